@@ -141,18 +141,58 @@ def confidence_loss(confidence: torch.Tensor, pred_distance: torch.Tensor, gt_di
     return _batch_mean(torch.sqrt(per_image + EPS_SQRT), has)
 
 
+def rays_hfov(rays: torch.Tensor) -> torch.Tensor:
+    """Horizontal FoV (B,) of a ray map (B, 3, H, W), measured along the middle row: the azimuth
+    span about the optical axis (atan2(x, z), so up to ±180°) of its known rays, extended by half
+    a pixel at each end (pixel centres to image edges). NaN where the row has < 2 known rays."""
+    row = rays[:, :, rays.shape[2] // 2, :]
+    known = torch.isfinite(row).all(dim=1)
+    az = torch.atan2(torch.nan_to_num(row[:, 0]), torch.nan_to_num(row[:, 2], nan=1.0))
+    inf = torch.full_like(az, float("inf"))
+    span = torch.where(known, az, -inf).amax(1) - torch.where(known, az, inf).amin(1)
+    n = known.sum(1).to(az.dtype)
+    out = span * n / (n - 1).clamp(min=1.0)
+    return torch.where(n >= 2, out.clamp(max=2 * math.pi), torch.full_like(out, float("nan")))
+
+
+FOV_LOGIT_CLIP = 1e-3   # targets within this fraction of 0 or 360° are pulled to it (finite logits)
+
+
+def fov_loss(pred_hfov: torch.Tensor, gt_rays: torch.Tensor, max_target: float | None = None) -> torch.Tensor:
+    """Auxiliary term (not in the paper): L1 between the angular module's horizontal FoV (B,)
+    and the GT rays' one, in the logit space of hFoV / 360° where the module predicts it, so a
+    panorama's 360° pulls as hard as a 60° photo's. Our addition for small from-scratch models,
+    whose camera head otherwise settles on one FoV for every image. Samples whose GT FoV is
+    above `max_target` (radians) are left out (see `--fov-max-deg` in model.train)."""
+    target = rays_hfov(gt_rays.detach())
+    has = torch.isfinite(target)
+    if max_target is not None:
+        has = has & (torch.nan_to_num(target, nan=0.0) <= max_target)
+    t = torch.nan_to_num(target, nan=math.pi) / (2 * math.pi)
+    p = pred_hfov / (2 * math.pi)
+    t = t.clamp(FOV_LOGIT_CLIP, 1 - FOV_LOGIT_CLIP)
+    p = p.clamp(1e-6, 1 - 1e-6)
+    err = (torch.logit(p) - torch.logit(t)).abs()
+    return _batch_mean(err, has)
+
+
 def total_loss(out: dict[str, torch.Tensor], gt_rays: torch.Tensor, gt_distance: torch.Tensor,
                mask: torch.Tensor | None = None, weights: dict[str, float] | None = None,
-               quantile: float = 0.1, polar_weight: float = 3.0, alpha: float = 0.7
-               ) -> dict[str, torch.Tensor]:
+               quantile: float = 0.1, polar_weight: float = 3.0, alpha: float = 0.7,
+               fov_max: float | None = None) -> dict[str, torch.Tensor]:
     """{"loss", "depth", "camera", "confidence"} for network outputs `out` (rays, distance,
     confidence at the network size). The camera term covers every pixel with a finite GT ray
-    (sky included); the distance terms need `mask` and a finite positive GT distance."""
+    (sky included); the distance terms need `mask` and a finite positive GT distance. A "fov"
+    weight > 0 (not an official term) adds `fov_loss` on `out["intrinsics"]`."""
     w = dict(WEIGHTS, **(weights or {}))
     terms = {
         "depth": distance_loss(out["distance"], gt_distance, mask, quantile),
         "camera": camera_loss(out["rays"], gt_rays, None, polar_weight, alpha),
         "confidence": confidence_loss(out["confidence"], out["distance"], gt_distance, mask),
     }
-    terms["loss"] = sum(w[k] * terms[k] for k in ("depth", "camera", "confidence"))
+    names = ["depth", "camera", "confidence"]
+    if w.get("fov", 0.0) > 0 and "intrinsics" in out:
+        terms["fov"] = fov_loss(out["intrinsics"][:, 0], gt_rays, fov_max)
+        names.append("fov")
+    terms["loss"] = sum(w[k] * terms[k] for k in names)
     return terms

@@ -76,6 +76,8 @@ class TrainConfig:
     quantile: float = 0.1
     zoom: tuple = (1.0, 1.4)
     full_view: float = 0.3
+    fov_max_deg: float | None = None        # the FoV term skips samples wider than this
+    mix_aspects: float = 0.0                # fraction of batches mixing all samples, cropped to one shape
     hflip: float = 0.5
     jitter: float = 0.3
     gamma: float = 0.3
@@ -354,6 +356,10 @@ def _device(name: str) -> torch.device:
     return dev
 
 
+def _fov_max(cfg: TrainConfig) -> float | None:
+    return None if cfg.fov_max_deg is None else math.radians(cfg.fov_max_deg)
+
+
 def _accumulate(net: UniK3D, batches: Batcher | Prefetcher, device: torch.device, amp, p_gt: float,
                 cfg: TrainConfig) -> tuple[dict[str, torch.Tensor], bool]:
     """Forward + backward of `cfg.accum` batches (gradients summed, each loss / accum).
@@ -367,7 +373,7 @@ def _accumulate(net: UniK3D, batches: Batcher | Prefetcher, device: torch.device
             pred = forward_train(net, batch["image"], batch["rays"], use_gt, cfg.detach_rays, cfg.token_grad)
         pred = {k: v.float() for k, v in pred.items()}
         terms = losses.total_loss(pred, batch["rays"], batch["distance"], batch["mask"],
-                                  cfg.loss_weights, cfg.quantile)
+                                  cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg))
         for k, v in terms.items():
             total[k] = total.get(k, 0.0) + v.detach() / cfg.accum
         if not bool(torch.isfinite(terms["loss"])):
@@ -401,7 +407,7 @@ def validate(net: UniK3D, ema: EMA | None, examples: list[dict], device: torch.d
         batch = {k: v.to(device) for k, v in ex.items()}
         pred = forward_train(scored, batch["image"])
         terms = losses.total_loss({k: v.float() for k, v in pred.items()}, batch["rays"], batch["distance"],
-                                  batch["mask"], cfg.loss_weights, cfg.quantile)
+                                  batch["mask"], cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg))
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) / len(examples)
     if scored is net and was_training:
@@ -455,7 +461,7 @@ def _train(cfg: TrainConfig, samples: SampleSet | None, state: dict | None, out:
     opt = torch.optim.AdamW(param_groups(net, cfg), betas=(0.9, 0.999))
     ema = EMA(net, cfg.ema) if cfg.ema > 0 else None
     aug = Augment(tuple(cfg.zoom), cfg.full_view, cfg.hflip, cfg.jitter, cfg.gamma, cfg.grayscale)
-    batcher = Batcher(samples, sizes, cfg.batch, aug, seed=cfg.seed)
+    batcher = Batcher(samples, sizes, cfg.batch, aug, seed=cfg.seed, mix=cfg.mix_aspects)
     step = 0
     if state is not None:
         opt.load_state_dict(state["optimizer"])
@@ -533,8 +539,9 @@ def _train(cfg: TrainConfig, samples: SampleSet | None, state: dict | None, out:
                 history.append(entry)
                 log_file.write(json.dumps(entry) + "\n")
                 log_file.flush()
+                fov = f" fov {last['fov']:.4f}" if "fov" in last else ""
                 log(f"step {step}/{cfg.steps}  loss {last['loss']:.4f} (depth {last['depth']:.4f} "
-                    f"camera {last['camera']:.4f} conf {last['confidence']:.4f})  "
+                    f"camera {last['camera']:.4f} conf {last['confidence']:.4f}{fov})  "
                     f"lr {entry['lr']:.2e}  p_gt {p_gt:.2f}  {rate:.2f} steps/s  "
                     f"ETA {_fmt_time((cfg.steps - step) / max(rate, 1e-9))}")
                 sums, window_steps, window_t = {}, 0, now
@@ -593,6 +600,9 @@ def add_arguments(parser: argparse.ArgumentParser, defaults: TrainConfig) -> Non
       help="write model.safetensors in float16 (half the size; training state stays fp32)")
     a("--no-detach-rays", dest="detach_rays", action="store_const", const=False,
       help="let the radial module's gradient reach the predicted rays")
+    a("--fov-weight", type=float, help="weight of the auxiliary FoV term (not in the paper; default 0 = off)")
+    a("--fov-max-deg", type=float, help="the FoV term leaves out samples wider than this (e.g. 350 to leave "
+      "panoramas to the ray loss); default: none left out")
     a("--token-grad", type=float, help=f"gradient scale into the class tokens (default {defaults.token_grad})")
     a("--gt-tau", type=float, help="GT-ray curriculum p = 1 - tanh(step/tau); 0 = off (default steps/2)")
     a("--freeze-encoder-norm", dest="freeze_encoder_norm", action="store_const", const=True,
@@ -605,6 +615,8 @@ def add_arguments(parser: argparse.ArgumentParser, defaults: TrainConfig) -> Non
     a("--seed", type=int, help=f"seed for init and data order (default {defaults.seed})")
     a("--log-every", type=int, help=f"steps between progress lines (default {defaults.log_every})")
     a("--save-every", type=int, help=f"steps between checkpoints (default {defaults.save_every})")
+    a("--mix-aspects", type=float, help="fraction of batches drawn from all samples and cropped to one "
+      "training shape, so the shape does not give the camera away (default 0)")
     a("--no-hflip", dest="hflip", action="store_const", const=0.0, help="no horizontal flips")
     a("--no-photometric", dest="photometric", action="store_const", const=False,
       help="no colour jitter / gamma / grayscale")
@@ -621,12 +633,15 @@ def config_from_args(args: argparse.Namespace, defaults: TrainConfig) -> tuple[T
     given = {k: v for k, v in vars(args).items() if v is not None}
     resume = bool(given.pop("resume", False))
     photometric = given.pop("photometric", True)
+    fov_weight = given.pop("fov_weight", None)
     base = defaults.to_dict()
     state = None
     if resume:
         state = read_state(Path(args.out))
         base.update(json.loads(state["config"]))
     base.update(given)
+    if fov_weight is not None:
+        base["loss_weights"] = {**base["loss_weights"], "fov": fov_weight}
     if photometric is False:
         base.update(jitter=0.0, gamma=0.0, grayscale=0.0)
     return TrainConfig.from_dict(base), state

@@ -428,11 +428,17 @@ def bucket_of(aspect: float, sizes: Sequence[tuple[int, int]]) -> int:
 class Batcher:
     """Random batches: a sample picks the batch's size (the size with the nearest aspect), and
     the batch is filled with samples of the same aspect bucket, so that panoramas train at
-    panorama shapes and photos at photo shapes."""
+    panorama shapes and photos at photo shapes.
+
+    With `mix` > 0, that fraction of the batches is filled from every sample instead, each
+    cropped to the batch's shape (a 4:3 window of a panorama, a 2:1 band of a photo): then
+    the image shape alone no longer tells the camera apart, which a small model trained from
+    scratch otherwise learns instead of the content (its FoV then follows the shape only)."""
 
     def __init__(self, samples: SampleSet, sizes: Sequence[tuple[int, int]], batch_size: int,
-                 aug: Augment, seed: int = 0) -> None:
+                 aug: Augment, seed: int = 0, mix: float = 0.0) -> None:
         self.samples, self.sizes, self.batch_size, self.aug = samples, list(sizes), batch_size, aug
+        self.mix = float(mix)
         self.rng = np.random.default_rng(seed)
         buckets: dict[int, list[int]] = {}
         for i, a in enumerate(samples.aspects):
@@ -444,6 +450,9 @@ class Batcher:
         anchor = int(self.rng.integers(len(self.samples)))
         b = self.bucket_of_sample[anchor]
         pool = self.buckets[b]
+        if self.mix > 0 and len(self.sizes) > 1 and self.rng.random() < self.mix:
+            b = int(self.rng.integers(len(self.sizes)))
+            pool = range(len(self.samples))
         picks = [anchor] + [int(pool[j]) for j in self.rng.integers(0, len(pool), self.batch_size - 1)]
         examples = [make_example(self.samples[i], self.sizes[b], self.rng, self.aug) for i in picks]
         return {k: torch.stack([e[k] for e in examples]) for k in examples[0]}

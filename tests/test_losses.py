@@ -151,3 +151,51 @@ def test_total_uses_the_official_weights():
     out = {"rays": pred_rays, "distance": gt * 1.5, "confidence": torch.full_like(gt, 0.3)}
     t = losses.total_loss(out, rays, gt)
     assert float(t["loss"]) == pytest.approx(float(t["depth"] + t["camera"] + 0.1 * t["confidence"]), rel=1e-6)
+
+
+def _pinhole_rays(h: int, w: int, hfov_deg: float) -> torch.Tensor:
+    f = 0.5 * w / math.tan(math.radians(hfov_deg) / 2)
+    v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    r = torch.stack([(u - w / 2) / f, (v - h / 2) / f, torch.ones_like(u)])
+    return (r / r.norm(dim=0, keepdim=True))[None]
+
+
+def _equirect_rays(h: int, w: int) -> torch.Tensor:
+    v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    lon, lat = (u / w - 0.5) * 2 * math.pi, (v / h - 0.5) * math.pi
+    return torch.stack([torch.cos(lat) * torch.sin(lon), torch.sin(lat), torch.cos(lat) * torch.cos(lon)])[None]
+
+
+def test_rays_hfov_measures_pinholes_and_panoramas():
+    # A pinhole's middle row spans its FoV minus half a pixel each side; the measure adds it back
+    # linearly, which is exact for equiangular rows and close for a pinhole's.
+    for fov in (40.0, 90.0, 120.0):
+        got = math.degrees(float(losses.rays_hfov(_pinhole_rays(30, 40, fov))[0]))
+        assert got == pytest.approx(fov, rel=0.02)
+    assert math.degrees(float(losses.rays_hfov(_equirect_rays(20, 40))[0])) == pytest.approx(360.0, abs=1e-3)
+    # Unknown rays at the ends of the row shorten the span; a row without two known rays has none.
+    r = _equirect_rays(20, 40)
+    r[..., :10] = float("nan")
+    assert math.degrees(float(losses.rays_hfov(r)[0])) == pytest.approx(270.0, abs=0.5)
+    r[..., 10, :39] = float("nan")
+    assert math.isnan(float(losses.rays_hfov(r)[0]))
+
+
+def test_fov_term_pulls_the_predicted_fov_toward_the_gt_in_logit_space():
+    gt = torch.cat([_pinhole_rays(12, 16, 60.0), _pinhole_rays(12, 16, 100.0)])
+    pred = torch.tensor([math.radians(60.0), math.radians(50.0)], requires_grad=True)
+    loss = losses.fov_loss(pred, gt)
+    logit = lambda deg: math.log(deg / (360.0 - deg))  # noqa: E731
+    gt100 = math.degrees(float(losses.rays_hfov(gt)[1]))
+    assert float(loss.detach()) == pytest.approx(0.5 * abs(logit(50.0) - logit(gt100)), abs=0.02)
+    loss.backward()
+    assert pred.grad[1] < 0 < -pred.grad[1]      # the 50° guess of a 100° view is pushed wider
+    # Left out above the limit: only the first sample counts.
+    assert float(losses.fov_loss(pred.detach(), gt, max_target=math.radians(80.0))) == pytest.approx(0.0, abs=0.02)
+    # Off by default; on with a "fov" weight, when the intrinsics are there.
+    out = {"rays": gt, "distance": torch.ones(2, 1, 12, 16), "confidence": torch.zeros(2, 1, 12, 16),
+           "intrinsics": torch.stack([pred.detach(), pred.detach(), pred.detach(), pred.detach()], 1)}
+    assert "fov" not in losses.total_loss(out, gt, torch.ones(2, 1, 12, 16))
+    t = losses.total_loss(out, gt, torch.ones(2, 1, 12, 16), weights={"fov": 2.0})
+    assert float(t["loss"]) == pytest.approx(float(t["depth"] + t["camera"] + 0.1 * t["confidence"]
+                                                   + 2.0 * t["fov"]), rel=1e-6)

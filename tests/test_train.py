@@ -431,3 +431,20 @@ def test_big_samples_are_downscaled_once_on_reading(tmp_path):
 def check(sample):
     from model.train_data import check_sample
     return check_sample({k: v for k, v in sample.items() if k != "f"})
+
+
+def test_mixed_batches_crop_every_kind_of_sample_to_one_shape():
+    from model.train_data import Batcher
+    photo, pano = room(42, 56, 60, 0), room(28, 56, 90, 1)
+    samples = SampleSet.from_samples([photo, pano])
+    sizes = [(42, 56), (28, 56)]
+    pure = Batcher(samples, sizes, 4, Augment(zoom=(1, 1), full_view=1.0), seed=0)
+    mixed = Batcher(samples, sizes, 4, Augment(zoom=(1, 1), full_view=1.0), seed=0, mix=1.0)
+
+    def kinds(batch):   # which source each example came from, told by its FoV
+        return {round(float(v), 1) for v in losses.rays_hfov(batch["rays"])}
+
+    for _ in range(10):
+        assert len(kinds(pure.next())) == 1      # one aspect bucket, one source per batch
+    seen = [kinds(mixed.next()) for _ in range(20)]
+    assert any(len(k) == 2 for k in seen)       # both sources, cropped to the batch's shape
