@@ -2,9 +2,13 @@
 
 1. Building a 1000×1000 mesh plus a 1 M-point cloud from a prediction (goal ≤ 0.5 s).
 2. The overhead of the whole pipeline over model time for a 1 MP image (goal ≤ 10 %): wall time of
-   `reconstruct_image` (worker start excluded, weights already loaded) minus the worker's own model
-   seconds, over those seconds. Needs model/ and weights: --weights W, else fixture weights made
-   from ../shared/unik3d (skipped with a note when neither is available).
+   a `ReconstructJob` (worker start excluded, weights already loaded) minus the model time, over
+   the model time. The model time is measured alone, by a bare predict request to the same worker
+   just before (its "network" stage: preprocessing, network, upsampling), so that Blender work
+   done while the network runs (prebuild.py) counts as overhead whenever it slows the network
+   down (on a CPU-only machine it competes for the cores). Needs model/ and weights: --weights
+   W, else fixture weights made from ../shared/unik3d (skipped with a note when neither is
+   available).
 
 Run: python bench/bench_build.py [--weights W] [--skip-pipeline]
 """
@@ -118,6 +122,16 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2) -> None:
             def progress(stage: str, fraction: float) -> None:
                 stamps.setdefault(f"{stage}:{fraction:g}", time.perf_counter())
 
+            alone: dict[str, float] = {}
+
+            def on_event(msg: dict) -> None:
+                if msg.get("event") == "progress":
+                    alone.setdefault(f"{msg.get('stage')}:{msg.get('fraction', 0):g}", time.perf_counter())
+
+            worker = worker_client.get_worker()
+            worker.request({"cmd": "predict", "image": str(photo), "resolution_level": level,
+                            "out": str(tmp / "alone.npz")}, on_event=on_event)
+            model_alone = alone["network:1"] - alone["network:0"]
             bpy.ops.wm.read_homefile(use_empty=True)
             job = reconstruct.ReconstructJob(str(photo), weights=weights, resolution_level=level,
                                              progress=progress)
@@ -127,15 +141,17 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2) -> None:
             network = stamps["network:1"] - stamps["network:0"]
             worker_seconds = float(job.predict_reply.get("seconds", float("nan")))
             n_mesh = len(made["mesh"].data.vertices)
-            overhead = total - network
-            ratios.append(overhead / network)
+            overhead = total - model_alone
+            ratios.append(overhead / model_alone)
             numpy_phase = stamps["build:0"] - stamps["write:1"]
             blender_phase = stamps["build:1"] - stamps["build:0"]
             print(f"pipeline run {run + 1}, 1 MP ({1155 * 866:,} px, level {level}): total {total:.2f} s, "
-                  f"model (network) {network:.2f} s, worker request {worker_seconds:.2f} s (decode + "
-                  f"network + npz), build {job.timings['build']:.2f} s incl. camera fit "
-                  f"({n_mesh:,} mesh vertices; npz read + fit + arrays {numpy_phase:.2f} s, Blender data "
-                  f"{blender_phase:.2f} s) -> overhead {overhead:.2f} s = {100 * overhead / network:.1f} %")
+                  f"model time alone {model_alone:.2f} s; in the job: network {network:.2f} s (with "
+                  f"{job.timings.get('prebuild', 0.0):.2f} s of prebuild beside it), worker request "
+                  f"{worker_seconds:.2f} s (decode + network + npz), build after it "
+                  f"{job.timings['build']:.2f} s incl. camera fit ({n_mesh:,} mesh vertices; npz read + "
+                  f"fit + arrays {numpy_phase:.2f} s, Blender data {blender_phase:.2f} s) -> overhead "
+                  f"{overhead:.2f} s = {100 * overhead / model_alone:.1f} %")
         best = min(ratios)
         print(f"pipeline overhead over model time: best {100 * best:.1f} %, worst {100 * max(ratios):.1f} % "
               f"of {runs} runs (goal <= 10 %) -> {'OK' if best <= 0.10 else 'OVER'}")

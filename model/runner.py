@@ -89,11 +89,13 @@ def load_rays(path: str | os.PathLike | None, hw: tuple[int, int]) -> np.ndarray
 
 def predict_to_files(predictor, image: Any, out: str | os.PathLike, *, camera: Any = None,
                      rays: Any = None, resolution_level: int = 9, ply: str | os.PathLike | None = None,
-                     progress: Progress | None = None) -> dict[str, np.ndarray]:
+                     progress: Progress | None = None,
+                     on_image: Callable[[np.ndarray], None] | None = None) -> dict[str, np.ndarray]:
     """Run `predictor.predict` and write `out` (.npz with NPZ_KEYS) and optionally `ply`.
 
     `image`: a path / PIL image / array; `camera`: a JSON path, dict or camera; `rays`: a `.npy`
-    path or an array. Inputs are all checked before the network runs.
+    path or an array. Inputs are all checked before the network runs. `on_image` gets the
+    decoded image (H×W×3 uint8) just before the network starts.
     """
     from .images import load_image
     report = progress or (lambda stage, fraction: None)
@@ -103,6 +105,8 @@ def predict_to_files(predictor, image: Any, out: str | os.PathLike, *, camera: A
     img = load_image(image)
     cam = load_camera(camera)
     ray_map = rays if isinstance(rays, np.ndarray) else load_rays(rays, img.shape[:2])
+    if on_image is not None:
+        on_image(img)
     report("network", 0.0)
     pred = predictor.predict(img, camera=cam, rays=ray_map, resolution_level=level)
     report("network", 1.0)

@@ -116,11 +116,27 @@ class Worker:
             raise RequestError("predict: \"camera\" must be {\"name\", \"params\"} or null")
         if rays is not None and not isinstance(rays, str):
             raise RequestError("predict: \"rays\" must be a .npy file path or null")
+        decoded = req.get("decoded")
+        if decoded is not None and not isinstance(decoded, str):
+            raise RequestError("predict: \"decoded\" must be a .npy file path or null")
         level = req.get("resolution_level", 9)
         runner = _import("runner")
         start = time.perf_counter()
+        on_image = None
+        if decoded:
+            def on_image(img) -> None:
+                # The decoded pixels, for the add-on to build with while the network runs. Only
+                # a head start: when they cannot be written, the add-on just goes without.
+                import numpy as np
+                try:
+                    np.save(decoded, img, allow_pickle=False)
+                except OSError:
+                    return
+                self.send({"id": self.current_id, "event": "image", "path": decoded,
+                           "size": [int(img.shape[1]), int(img.shape[0])]})
         runner.predict_to_files(self.predictor, image, out, camera=camera, rays=rays,
-                                resolution_level=level, ply=req.get("ply"), progress=self.progress)
+                                resolution_level=level, ply=req.get("ply"), progress=self.progress,
+                                on_image=on_image)
         return {"ok": True, "out": out, "seconds": round(time.perf_counter() - start, 3)}
 
     def predict_frames(self, req: dict) -> dict:

@@ -100,6 +100,19 @@ for inst in dg.object_instances:
 r["cloud_instances"] = len(clouds)
 if clouds:
     r["cloud_points"], r["cloud_gap"], r["cloud_attrs"] = clouds[0]["points"], clouds[0]["gap"], clouds[0]["attrs"]
+# The same from a prebuild (the head start built while the network runs).
+from unik3d_blender.prebuild import prebuild
+pre = prebuild(img, "P42", ("mesh", "points", "camera"), mesh_step=1)
+pre_cloud = pre.cloud
+res2 = build_from_prediction(pred, "P42", ("mesh", "points", "camera"), mesh_step=1, prebuilt=pre)
+r["prebuilt_used"] = res2["points"] == pre_cloud
+r["prebuilt_mesh_gap"] = max_gap(world_positions(res2["mesh"].data, res2["mesh"].matrix_world), expected)
+dg = bpy.context.evaluated_depsgraph_get()
+gaps = [max_gap(world_positions(inst.object.data, inst.matrix_world.copy()), expected)
+        for inst in dg.object_instances
+        if inst.object.type == "POINTCLOUD" and inst.object.original == res2["points"]]
+r["prebuilt_cloud_gaps"] = gaps
+r["prebuilt_cloud_material"] = [m.name for m in res2["points"].data.materials]
 cam = res["camera"]
 r["camera"] = {"type": cam.data.type, "lens": cam.data.lens, "sensor": cam.data.sensor_width,
                "forward": list(cam.matrix_world.to_3x3() @ __import__("mathutils").Vector((0, 0, -1)))}
@@ -130,6 +143,9 @@ def test_registers_and_builds_in_blender_42() -> None:
     fwd = r["camera"]["forward"]
     assert fwd[1] > 0.999 and abs(fwd[0]) < 1e-3 and abs(fwd[2]) < 1e-3
     assert r["ops_after"] == []
+    assert r["prebuilt_used"] and r["prebuilt_mesh_gap"] < 1e-4
+    assert len(r["prebuilt_cloud_gaps"]) == 1 and r["prebuilt_cloud_gaps"][0] < 1e-4
+    assert r["prebuilt_cloud_material"] == ["P42 Points"]
 
 
 _INSTALL = r'''

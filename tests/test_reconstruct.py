@@ -17,6 +17,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from unik3d_blender import points, reconstruct, worker_client  # noqa: E402
+from unik3d_blender.prebuild import prebuild  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402
 from unik3d_blender.prediction import Prediction  # noqa: E402
 
@@ -366,4 +367,159 @@ def test_non_blocking_start_reports_a_worker_without_torch(user_scene, fake_work
         time.sleep(0.01)
     assert job.state == "failed" and "torch is not installed" in job.error and sys.executable in job.error
     assert not job.worker.alive() and worker_client.live_worker(sys.executable) is None
+    assert snapshot() == before
+
+
+# -- the head start built while the network runs (prebuild.py) ----------------------------------
+# A build that takes it makes exactly what a plain build makes; a prebuild that cannot be used,
+# or a run that fails or is cancelled after it, leaves nothing behind.
+PH, PW = 21, 34
+
+
+def prebuild_prediction(holes: bool = False) -> Prediction:
+    u, v = np.meshgrid(np.arange(PW) + 0.5, np.arange(PH) + 0.5)
+    rays = np.stack([(u - PW / 2) / 25, (v - PH / 2) / 25, np.ones_like(u)], -1)
+    dist = 2.0 + 0.05 * u + 0.5 * (u > PW / 2)          # with a depth jump
+    if holes:
+        dist[3:6, 4:9] = np.nan
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (PH, PW, 3), dtype=np.uint8)
+    conf = rng.random((PH, PW)).astype(np.float32)
+    return Prediction.from_rays(rays, dist, image=img, confidence=conf)
+
+
+def _attr(data, name: str, prop: str = "value") -> np.ndarray:
+    a = data.attributes[name]
+    width = {"vector": 3 if a.data_type == "FLOAT_VECTOR" else 2, "color": 4}.get(prop, 1)
+    if a.data_type == "INT32_2D":
+        width = 2
+    out = np.empty(len(a.data) * width, np.float64 if a.data_type.startswith("FLOAT") else np.int64)
+    a.data.foreach_get(prop, out)
+    return out
+
+
+def mesh_arrays(obj) -> dict:
+    m = obj.data
+    return {"position": _attr(m, "position", "vector"), "corner_vert": _attr(m, ".corner_vert"),
+            "edges": _attr(m, ".edge_verts"), "uv": _attr(m, "UVMap", "vector"),
+            "distance": _attr(m, "distance"), "confidence": _attr(m, "confidence"),
+            "stretch": _attr(m, "stretch"), "materials": [x.name for x in m.materials]}
+
+
+def cloud_arrays(obj) -> dict:
+    c = obj.data
+    return {"position": _attr(c, "position", "vector"), "radius": _attr(c, "radius"),
+            "color": _attr(c, "Color", "color"), "confidence": _attr(c, "confidence"),
+            "distance": _attr(c, "distance"), "materials": [x.name for x in c.materials]}
+
+
+def counts() -> dict:
+    return {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "pointclouds", "images",
+                                                    "materials", "node_groups", "scenes")}
+
+
+def compare(plain: dict, fast: dict) -> None:
+    for kind, arrays in (("mesh", mesh_arrays), ("points", cloud_arrays)):
+        a, b = arrays(plain[kind]), arrays(fast[kind])
+        for key in a:
+            if key == "materials":
+                assert len(a[key]) == len(b[key]) == 1
+            else:
+                np.testing.assert_array_equal(a[key], b[key], err_msg=f"{kind} {key}")
+    pa, pb = np.empty(PW * PH * 4, np.float32), np.empty(PW * PH * 4, np.float32)
+    plain["image"].pixels.foreach_get(pa)
+    fast["image"].pixels.foreach_get(pb)
+    np.testing.assert_array_equal(pa, pb)
+    assert fast["image"].packed_file is not None
+
+
+@pytest.mark.parametrize("holes", [False, True])
+@pytest.mark.parametrize("step", [1, 3])
+def test_a_build_from_a_prebuild_makes_what_a_plain_build_makes(bpy_fresh, holes, step):
+    pred = prebuild_prediction(holes)
+    kw = dict(fit=FixedFit(), mesh_step=step, points_step=step)
+    before = counts()
+    plain = reconstruct.build_from_prediction(pred, "plain", **kw)
+    made_plain = {k: v - before[k] for k, v in counts().items()}
+    before = counts()
+    pre = prebuild(pred.image, "fast", reconstruct.OUTPUTS, mesh_step=step, points_step=step)
+    pre_image, pre_mesh, pre_cloud = pre.image, pre.mesh, pre.cloud
+    fast = reconstruct.build_from_prediction(pred, "fast", prebuilt=pre, **kw)
+    assert fast["image"] == pre_image
+    # Same datablocks: with holes the prebuilt mesh and cloud did not fit and are gone again.
+    assert {k: v - before[k] for k, v in counts().items()} == made_plain
+    compare(plain, fast)
+    if not holes:   # the prebuilt ones were used, under the build's names
+        assert fast["mesh"].data == pre_mesh and fast["points"] == pre_cloud
+        assert fast["mesh"].data.name == "fast Mesh" and "unik3d_grid" not in fast["mesh"].data
+        assert fast["points"].name == "fast Points" and "unik3d_grid" not in fast["points"]
+
+
+def test_a_prebuild_for_another_image_size_or_grid_is_removed(bpy_fresh):
+    pred = prebuild_prediction()
+    before = counts()
+    reconstruct.build_from_prediction(pred, "plain", fit=FixedFit())
+    made_plain = {k: v - before[k] for k, v in counts().items()}
+    for pixels, step in ((pred.image[:-1], None), (pred.image, 2)):
+        before = counts()
+        pre = prebuild(pixels, "other", reconstruct.OUTPUTS, mesh_step=step)
+        reconstruct.build_from_prediction(pred, "other", prebuilt=pre, fit=FixedFit())
+        assert {k: v - before[k] for k, v in counts().items()} == made_plain
+
+
+def test_a_failing_build_also_removes_the_prebuild(user_scene, monkeypatch):
+    pred = prebuild_prediction()
+    before = snapshot()
+    pre = prebuild(pred.image, "broken", reconstruct.OUTPUTS)
+    assert snapshot() != before                       # orphan datablocks exist meanwhile …
+    assert not any(o.users_collection for o in bpy.data.objects if o.name.startswith("broken"))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr("unik3d_blender.mesh.fill_mesh", broken)
+    with pytest.raises(RuntimeError):
+        reconstruct.build_from_prediction(pred, "broken", prebuilt=pre, fit=FixedFit())
+    assert snapshot() == before                       # … and none afterwards
+
+
+def test_prebuild_refuses_what_is_not_decoded_pixels(bpy_fresh):
+    before = counts()
+    for bad in (np.zeros((4, 5), np.uint8), np.zeros((4, 5, 3), np.float32), "image.png"):
+        with pytest.raises(ValueError):
+            prebuild(bad, "bad", reconstruct.OUTPUTS)
+    assert counts() == before
+
+
+def test_the_job_prebuilds_while_the_network_runs_and_a_crash_then_leaves_nothing(
+        user_scene, fake_worker, tmp_path):
+    before = snapshot()
+    crash = tmp_path / "late-crash.png"
+    crash.write_bytes(b"x")
+    job = reconstruct.ReconstructJob(str(crash))
+    with pytest.raises(AddonError, match="Segmentation fault"):
+        job.run()
+    assert "prebuild" in job.timings and job.prebuild_error is None
+    assert snapshot() == before
+    # A run that goes through uses the prebuild (its mesh keeps the prebuilt datablock).
+    good = tmp_path / "good.png"
+    good.write_bytes(b"x")
+    job = reconstruct.ReconstructJob(str(good))
+    made = job.run()
+    assert "prebuild" in job.timings and job.prebuild_error is None
+    assert made["mesh"].data.name == "good Mesh" and len(made["points"].data.points) == 8 * 6
+
+
+def test_cancel_after_the_prebuild_removes_it(user_scene, fake_worker, tmp_path):
+    slow = tmp_path / "slow.png"
+    slow.write_bytes(b"x")
+    before = snapshot()
+    job = reconstruct.ReconstructJob(str(slow))
+    job.start()
+    t = time.time()
+    while job.prebuilt is None and time.time() - t < 10:
+        job.poll()
+        time.sleep(0.01)
+    assert job.prebuilt is not None and job.state == "predicting"
+    job.cancel()
     assert snapshot() == before

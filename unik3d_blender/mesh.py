@@ -97,10 +97,14 @@ def _ids(used: np.ndarray, start: int) -> tuple[np.ndarray, int]:
     return ids, start + n
 
 
-def grid_geometry(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
+def grid_geometry(pred: Prediction, step: int = 1, topology: bool = True) -> dict[str, np.ndarray]:
     """The mesh as arrays: vertices (camera-local), triangles, the edges those triangles use and
     each corner's edge, per-vertex pixel (row, col), distance, confidence, per-face stretch.
-    Pure numpy (also used by exports and tests)."""
+    Pure numpy (also used by exports and tests).
+
+    `full_grid` says whether every grid vertex is valid (the usual case), when the topology is
+    that of `full_grid_topology`. With `topology=False` a full grid's topology arrays are left
+    out (a mesh prebuilt with `topology_mesh` already has them); other grids always get theirs."""
     h, w = pred.height, pred.width
     rows, cols = sample_indices(h, step), sample_indices(w, step)
     P = _subsample(pred.points, rows, cols, step)
@@ -126,7 +130,7 @@ def grid_geometry(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
         distance = D[valid]
         confidence = _subsample(pred.confidence, rows, cols, step)[valid]
 
-    out = {"rows": pix_rows, "cols": pix_cols,
+    out = {"rows": pix_rows, "cols": pix_cols, "full_grid": all_valid,
            "vertices": np.ascontiguousarray(vertices, np.float32),
            "distance": np.ascontiguousarray(distance, np.float32),
            "confidence": np.ascontiguousarray(confidence, np.float32)}
@@ -141,8 +145,6 @@ def grid_geometry(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
         sg = _edge_stretch2(P[:-1, 1:], P[1:, :-1], D[:-1, 1:], D[1:, :-1], R[:-1, 1:], R[1:, :-1])
         upper_s = np.maximum(np.maximum(sv[:, :-1], sg), sh[:-1, :])
         lower_s = np.maximum(np.maximum(sg, sh[1:, :]), sv[:, 1:])
-    # Cell (i, j) has corners a=(i,j), b=(i,j+1), c=(i+1,j), d=(i+1,j+1) and triangles (a, c, b)
-    # and (b, c, d): counter-clockwise seen from the camera, so normals face it.
     a, b = index[:-1, :-1], index[:-1, 1:]
     c, d = index[1:, :-1], index[1:, 1:]
     if all_valid:
@@ -157,19 +159,44 @@ def grid_geometry(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
         return x.reshape(-1) if ok is None else x[ok]
 
     nf = n_up + n_lo
-    tris = np.empty((nf, 3), np.int32)
-    tris[:n_up] = _columns([a, c, b], upper_ok, n_up)
-    tris[n_up:] = _columns([b, c, d], lower_ok, n_lo)
     stretch = np.empty(nf, np.float32)
     stretch[:n_up] = pick(upper_s, upper_ok)
     stretch[n_up:] = pick(lower_s, lower_ok)
     with np.errstate(invalid="ignore"):
         np.sqrt(stretch, out=stretch)
     stretch[~np.isfinite(stretch)] = np.float32(1e30)
+    out["stretch"] = stretch
+    if all_valid:
+        if topology:
+            out.update(full_grid_topology(gh, gw))
+        return out
+    out.update(_masked_topology(index, upper_ok, lower_ok, n_up, n_lo))
+    return out
 
+
+def full_grid_topology(gh: int, gw: int) -> dict[str, np.ndarray]:
+    """Triangles, edges and corner edges of a gh × gw vertex grid with every vertex kept: what
+    `grid_geometry` gives a fully valid prediction, known before the prediction is."""
+    index = np.arange(gh * gw, dtype=np.int32).reshape(gh, gw)
+    n = (gh - 1) * (gw - 1)
+    return _masked_topology(index, None, None, n, n)
+
+
+def _masked_topology(index: np.ndarray, upper_ok: np.ndarray | None, lower_ok: np.ndarray | None,
+                     n_up: int, n_lo: int) -> dict[str, np.ndarray]:
+    """Cell (i, j) has corners a=(i,j), b=(i,j+1), c=(i+1,j), d=(i+1,j+1) and triangles (a, c, b)
+    and (b, c, d): counter-clockwise seen from the camera, so normals face it. Upper triangles
+    come first, then lower ones, each row by row (the order of the `stretch` values)."""
+    gh, gw = index.shape
+    a, b = index[:-1, :-1], index[:-1, 1:]
+    c, d = index[1:, :-1], index[1:, 1:]
+    nf = n_up + n_lo
+    tris = np.empty((nf, 3), np.int32)
+    tris[:n_up] = _columns([a, c, b], upper_ok, n_up)
+    tris[n_up:] = _columns([b, c, d], lower_ok, n_lo)
     # Edges used by the kept triangles (so that no loose wire is left at holes), numbered
     # horizontal, then vertical, then diagonal; corner k's edge runs to corner k+1.
-    if all_valid:
+    if upper_ok is None:
         used_h = used_v = used_g = None
         eh = np.arange(gh * (gw - 1), dtype=np.int32).reshape(gh, gw - 1)
         ev = np.arange((gh - 1) * gw, dtype=np.int32).reshape(gh - 1, gw) + eh.size
@@ -195,8 +222,7 @@ def grid_geometry(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
     corner_edges = np.empty((nf, 3), np.int32)
     corner_edges[:n_up] = _columns([ev[:, :-1], eg, eh[:-1]], upper_ok, n_up)
     corner_edges[n_up:] = _columns([eg, eh[1:], ev[:, 1:]], lower_ok, n_lo)
-    out.update(triangles=tris, stretch=stretch, edges=edges, corner_edges=corner_edges)
-    return out
+    return {"triangles": tris, "edges": edges, "corner_edges": corner_edges}
 
 
 def set_attribute(data, name: str, data_type: str, domain: str, values: np.ndarray,
@@ -208,35 +234,59 @@ def set_attribute(data, name: str, data_type: str, domain: str, values: np.ndarr
 
 def new_mesh(name: str, geo: dict[str, np.ndarray], width: int, height: int) -> bpy.types.Mesh:
     """A Mesh datablock from `grid_geometry` arrays, with UVs and attributes."""
-    mesh = bpy.data.meshes.new(name)
-    nv, nf = len(geo["vertices"]), len(geo["triangles"])
-    mesh.vertices.add(nv)
+    mesh = _mesh_with_topology(name, len(geo["vertices"]), geo, geo["rows"], geo["cols"], width, height)
+    fill_mesh(mesh, geo)
+    return mesh
+
+
+def topology_mesh(name: str, height: int, width: int, step: int) -> bpy.types.Mesh:
+    """The mesh of a fully valid `height` × `width` prediction at `step`, before the prediction
+    exists: faces, edges and UVs, every vertex at the origin. `fill_mesh` completes it."""
+    rows, cols = sample_indices(height, step), sample_indices(width, step)
+    gh, gw = len(rows), len(cols)
+    topo = full_grid_topology(gh, gw) if gh > 1 and gw > 1 else {"triangles": np.zeros((0, 3), np.int32)}
+    pix_rows = np.repeat(rows.astype(np.int32), gw)
+    pix_cols = np.tile(cols.astype(np.int32), gh)
+    mesh = _mesh_with_topology(name, gh * gw, topo, pix_rows, pix_cols, width, height)
+    mesh["unik3d_grid"] = [int(height), int(width), int(step)]
+    return mesh
+
+
+def fill_mesh(mesh: bpy.types.Mesh, geo: dict[str, np.ndarray]) -> None:
+    """Positions and the per-vertex / per-face values of `geo` into a mesh of the same topology."""
     set_attribute(mesh, "position", "FLOAT_VECTOR", "POINT", geo["vertices"], "vector")
+    set_attribute(mesh, "distance", "FLOAT", "POINT", geo["distance"])
+    set_attribute(mesh, "confidence", "FLOAT", "POINT", geo["confidence"])
+    set_attribute(mesh, "stretch", "FLOAT", "FACE", geo["stretch"])
+    mesh.update()
+
+
+def _mesh_with_topology(name: str, nv: int, topo: dict[str, np.ndarray], rows: np.ndarray,
+                        cols: np.ndarray, width: int, height: int) -> bpy.types.Mesh:
+    mesh = bpy.data.meshes.new(name)
+    nf = len(topo["triangles"])
+    mesh.vertices.add(nv)
     if nf:
         mesh.loops.add(3 * nf)
         mesh.polygons.add(nf)
-        mesh.edges.add(len(geo["edges"]))
-        set_attribute(mesh, ".edge_verts", "INT32_2D", "EDGE", geo["edges"])
-        set_attribute(mesh, ".corner_vert", "INT", "CORNER", geo["triangles"])
-        set_attribute(mesh, ".corner_edge", "INT", "CORNER", geo["corner_edges"])
+        mesh.edges.add(len(topo["edges"]))
+        set_attribute(mesh, ".edge_verts", "INT32_2D", "EDGE", topo["edges"])
+        set_attribute(mesh, ".corner_vert", "INT", "CORNER", topo["triangles"])
+        set_attribute(mesh, ".corner_edge", "INT", "CORNER", topo["corner_edges"])
         mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * nf, 3, dtype=np.int32))
     # Edges are given, so no edge calculation (the slowest part of building a big mesh).
-    mesh.update()
     # UVs: pixel centres, v up (Blender images start at the bottom row). A FLOAT2 corner
     # attribute is a UV map.
-    u = (geo["cols"].astype(np.float32) + np.float32(0.5)) * np.float32(1.0 / width)
-    v = np.float32(1.0) - (geo["rows"].astype(np.float32) + np.float32(0.5)) * np.float32(1.0 / height)
+    u = (cols.astype(np.float32) + np.float32(0.5)) * np.float32(1.0 / width)
+    v = np.float32(1.0) - (rows.astype(np.float32) + np.float32(0.5)) * np.float32(1.0 / height)
     uv_vert = np.stack([u, v], axis=1)
     if nf:
         # Gather each (u, v) pair as one 8-byte item: several times faster than take(axis=0).
         pairs = np.ascontiguousarray(uv_vert, np.float32).view(np.int64).reshape(-1)
-        corner_uv = pairs[geo["triangles"].reshape(-1)].view(np.float32)
+        corner_uv = pairs[topo["triangles"].reshape(-1)].view(np.float32)
         set_attribute(mesh, "UVMap", "FLOAT2", "CORNER", corner_uv, "vector")
     else:
         mesh.attributes.new("UVMap", "FLOAT2", "CORNER")
-    set_attribute(mesh, "distance", "FLOAT", "POINT", geo["distance"])
-    set_attribute(mesh, "confidence", "FLOAT", "POINT", geo["confidence"])
-    set_attribute(mesh, "stretch", "FLOAT", "FACE", geo["stretch"])
     return mesh
 
 
@@ -288,15 +338,26 @@ def build_mesh_object(pred: Prediction, name: str, *, step: int | None = None,
                       max_stretch: float = DEFAULT_MAX_STRETCH,
                       material: bpy.types.Material | None = None,
                       created: list | None = None,
-                      geo: dict[str, np.ndarray] | None = None) -> bpy.types.Object:
+                      geo: dict[str, np.ndarray] | None = None,
+                      prebuilt: bpy.types.Mesh | None = None) -> bpy.types.Object:
     """The mesh object (not linked to any collection). Datablocks made are appended to `created`.
-    `geo`: `grid_geometry(pred, step)` when already computed (e.g. in a worker thread)."""
+    `geo`: `grid_geometry(pred, step)` when already computed (e.g. in a worker thread).
+    `prebuilt`: a `topology_mesh` of this grid, used when the prediction fills the whole grid
+    (the caller removes it otherwise)."""
     created = created if created is not None else []
     step = int(step) if step else auto_step(pred.height, pred.width)
     if geo is None:
-        geo = grid_geometry(pred, step)
-    mesh = new_mesh(name, geo, pred.width, pred.height)
-    created.append(mesh)
+        geo = grid_geometry(pred, step, topology=prebuilt is None)
+    if prebuilt is not None and geo["full_grid"] and "triangles" not in geo:
+        mesh = prebuilt
+        mesh.name = name
+        del mesh["unik3d_grid"]
+        fill_mesh(mesh, geo)
+    else:
+        if "triangles" not in geo:
+            geo = grid_geometry(pred, step)
+        mesh = new_mesh(name, geo, pred.width, pred.height)
+        created.append(mesh)
     if material is not None:
         mesh.materials.append(material)
     obj = bpy.data.objects.new(name, mesh)

@@ -58,8 +58,10 @@ def pixel_angle(rays: np.ndarray) -> np.ndarray:
     return np.where(count > 0, angle, np.float32(1e-3)).astype(np.float32, copy=False)
 
 
-def cloud_arrays(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
-    """Positions (camera-local), colour, radius, confidence, distance and pixel of every point."""
+def cloud_arrays(pred: Prediction, step: int = 1, colors: bool = True) -> dict[str, np.ndarray]:
+    """Positions (camera-local), colour, radius, confidence, distance and pixel of every point.
+    `full_grid`: every grid pixel made a point (the usual case). `colors=False` leaves the
+    colours out of a full grid (a `prebuilt_cloud` already has them)."""
     rows, cols = sample_indices(pred.height, step), sample_indices(pred.width, step)
     P = _subsample(pred.points, rows, cols, step)
     D = _subsample(pred.distance, rows, cols, step)
@@ -80,10 +82,12 @@ def cloud_arrays(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
         r = np.broadcast_to(rows[:, None], (gh, gw))[valid].astype(np.int32)
         c = np.broadcast_to(cols[None, :], (gh, gw))[valid].astype(np.int32)
         image = None if pred.image is None else pred.image[r, c]
-    color = np.empty((n, 4), np.float32)
-    color[:, 3] = 1.0
-    color[:, :3] = 0.6 if image is None else srgb_to_linear(image)
+    full = bool(valid.all())
+    color = None
+    if colors or not full:
+        color = point_colors(image, n)
     return {
+        "full_grid": full,
         "positions": np.ascontiguousarray(pick(P) * CV_TO_LOCAL, np.float32),
         "color": color,
         "radius": np.ascontiguousarray(pick(radius_grid), np.float32),
@@ -91,6 +95,14 @@ def cloud_arrays(pred: Prediction, step: int = 1) -> dict[str, np.ndarray]:
         "distance": np.ascontiguousarray(pick(D), np.float32),
         "rows": r, "cols": c,
     }
+
+
+def point_colors(image: np.ndarray | None, n: int) -> np.ndarray:
+    """(n, 4) linear RGBA point colours from (n, 3) sRGB uint8 pixels (grey without an image)."""
+    color = np.empty((n, 4), np.float32)
+    color[:, 3] = 1.0
+    color[:, :3] = 0.6 if image is None else srgb_to_linear(image)
+    return color
 
 
 def _points_node_group(name: str, material: bpy.types.Material | None) -> bpy.types.NodeTree:
@@ -116,21 +128,65 @@ def _points_node_group(name: str, material: bpy.types.Material | None) -> bpy.ty
 
 def build_points_object(pred: Prediction, name: str, *, step: int = 1,
                         material: bpy.types.Material | None = None, created: list | None = None,
-                        arrays: dict[str, np.ndarray] | None = None) -> bpy.types.Object:
+                        arrays: dict[str, np.ndarray] | None = None,
+                        prebuilt: bpy.types.Object | None = None) -> bpy.types.Object:
     """The point-cloud object (not linked to any collection; on 5.0 the conversion happens in a
-    throw-away scene). `arrays`: `cloud_arrays(pred, step)` when already computed."""
+    throw-away scene). `arrays`: `cloud_arrays(pred, step)` when already computed. `prebuilt`:
+    a `prebuilt_cloud` of this grid, used when every grid pixel makes a point (the caller
+    removes it otherwise)."""
     created = created if created is not None else []
     if arrays is None:
+        arrays = cloud_arrays(pred, step, colors=prebuilt is None)
+    if prebuilt is not None and arrays["full_grid"]:
+        obj = prebuilt
+        obj.name = obj.data.name = name
+        del obj["unik3d_grid"]
+        fill_cloud(obj.data, arrays)
+        if material is not None:
+            obj.data.materials.append(material)
+            tree = obj.modifiers["UniK3D Points"].node_group if "UniK3D Points" in obj.modifiers else None
+            if tree is not None:
+                node = next(n for n in tree.nodes if n.bl_idname == "GeometryNodeSetMaterial")
+                node.inputs["Material"].default_value = material
+        return obj
+    if arrays["color"] is None:
         arrays = cloud_arrays(pred, step)
-    n = len(arrays["positions"])
+    obj = _new_cloud_object(name, len(arrays["positions"]), arrays["color"], int(step), material, created)
+    fill_cloud(obj.data, arrays)
+    return obj
+
+
+def prebuilt_cloud(name: str, image: np.ndarray, step: int, created: list) -> bpy.types.Object:
+    """The cloud of a fully valid prediction of `image` (H×W×3 sRGB uint8) at `step`, before the
+    prediction exists: one point per grid pixel, coloured, at the origin. `fill_cloud` (through
+    `build_points_object(prebuilt=...)`) completes it."""
+    h, w = image.shape[:2]
+    rows, cols = sample_indices(h, step), sample_indices(w, step)
+    pixels = _subsample(image, rows, cols, step).reshape(-1, 3)
+    obj = _new_cloud_object(name, len(pixels), point_colors(pixels, len(pixels)), int(step), None, created)
+    obj["unik3d_grid"] = [int(h), int(w), int(step)]
+    return obj
+
+
+def fill_cloud(data, arrays: dict[str, np.ndarray]) -> None:
+    """Positions, radius, confidence and distance into a cloud (PointCloud, or the 4.2 vertex mesh)."""
+    set_attribute(data, "position", "FLOAT_VECTOR", "POINT", arrays["positions"], "vector")
+    set_attribute(data, "radius", "FLOAT", "POINT", arrays["radius"])
+    set_attribute(data, "confidence", "FLOAT", "POINT", arrays["confidence"])
+    set_attribute(data, "distance", "FLOAT", "POINT", arrays["distance"])
+    data.update_tag()
+
+
+def _new_cloud_object(name: str, n: int, color: np.ndarray, step: int,
+                      material: bpy.types.Material | None, created: list) -> bpy.types.Object:
+    """A cloud object of n points at the origin with their colours (and zero radius, confidence
+    and distance, so that every attribute exists before a conversion)."""
     mesh = bpy.data.meshes.new(name)
     created.append(mesh)
     mesh.vertices.add(n)
-    set_attribute(mesh, "position", "FLOAT_VECTOR", "POINT", arrays["positions"], "vector")
-    set_attribute(mesh, "radius", "FLOAT", "POINT", arrays["radius"])
-    set_attribute(mesh, COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT", arrays["color"], "color")
-    set_attribute(mesh, "confidence", "FLOAT", "POINT", arrays["confidence"])
-    set_attribute(mesh, "distance", "FLOAT", "POINT", arrays["distance"])
+    set_attribute(mesh, COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT", color, "color")
+    for attr in ("radius", "confidence", "distance"):
+        mesh.attributes.new(attr, "FLOAT", "POINT")
     obj = bpy.data.objects.new(name, mesh)
     created.append(obj)
     obj["unik3d_points_step"] = int(step)

@@ -174,7 +174,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
                           image: bpy.types.Image | None = None, fit=None,
                           progress: Progress | None = None,
                           metadata: dict | None = None, exact_rig: str = "AUTO",
-                          ray_map_dir: str | os.PathLike | None = None) -> dict[str, bpy.types.ID]:
+                          ray_map_dir: str | os.PathLike | None = None,
+                          prebuilt=None) -> dict[str, bpy.types.ID]:
     """Build the rig for `pred` into a new collection named `name` (made unique by Blender).
 
     Returns {"collection", "rig", and per output "camera"/"mesh"/"points"/"rays", plus "image",
@@ -182,7 +183,9 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
     materials and the camera background instead of packing the prediction's pixels.
     `exact_rig`: "auto" (the exact OSL camera when no parametric one reproduces the rays, Blender
     ≥ 4.5), "always" or "never"; its ray-map EXR goes to `ray_map_dir` (default: next to the saved
-    .blend, else a temporary folder) and is packed into the file."""
+    .blend, else a temporary folder) and is packed into the file. `prebuilt`: a
+    `prebuild.Prebuilt` made from the same image while the network ran; this build owns it from
+    here on (uses what fits, removes the rest, and all of it on failure)."""
     from . import materials, mesh, points, rig
 
     outputs = check_outputs(outputs)
@@ -206,23 +209,36 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
     # (numpy releases the GIL), so that a failure there leaves the scene untouched and the
     # Blender side below only copies finished arrays in.
     mesh_step = mesh_step or mesh.auto_step(pred.height, pred.width)
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        fit_job = None
-        if "camera" in outputs and fit is None:
-            from .camera_fit import fit_camera
-            fit_job = pool.submit(fit_camera, pred.rays)
-        geo_job = pool.submit(mesh.grid_geometry, pred, mesh_step) if "mesh" in outputs else None
-        cloud_job = pool.submit(points.cloud_arrays, pred, points_step) if "points" in outputs else None
-        fit = fit_job.result() if fit_job is not None else fit
-        geo = geo_job.result() if geo_job is not None else None
-        cloud = cloud_job.result() if cloud_job is not None else None
+    pre = _adopt(prebuilt, pred, mesh_step, points_step)
+    created: list = list(pre.ids) if pre is not None else []
+    try:
+        with ThreadPoolExecutor(max_workers=3) as pool:
+            fit_job = None
+            if "camera" in outputs and fit is None:
+                from .camera_fit import fit_camera
+                fit_job = pool.submit(fit_camera, pred.rays)
+            geo_job = cloud_job = None
+            if "mesh" in outputs:
+                geo_job = pool.submit(mesh.grid_geometry, pred, mesh_step, pre is None or pre.mesh is None)
+            if "points" in outputs:
+                cloud_job = pool.submit(points.cloud_arrays, pred, points_step, pre is None or pre.cloud is None)
+            fit = fit_job.result() if fit_job is not None else fit
+            geo = geo_job.result() if geo_job is not None else None
+            cloud = cloud_job.result() if cloud_job is not None else None
+    except BaseException:
+        remove_ids(created)
+        raise
 
     report = progress or (lambda stage, fraction: None)
     name = name.strip()
-    created: list = []
     try:
         report("build", 0.0)
         img = image
+        if pre is not None and pre.image is not None:
+            if img is None and pred.image is not None:
+                img = pre.image
+            else:
+                pre.discard(["image"])
         if img is None and pred.image is not None:
             img = materials.new_image(name, pred.image)
             created.append(img)
@@ -252,7 +268,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
             created.append(pmat)
             result["points_material"] = pmat
             pts = points.build_points_object(pred, f"{name} Points", step=points_step, material=pmat,
-                                             created=created, arrays=cloud)
+                                             created=created, arrays=cloud,
+                                             prebuilt=pre.cloud if pre is not None else None)
             rig.attach(pts, rig_obj, coll)
             result["points"] = pts
         report("build", 0.6)
@@ -262,7 +279,7 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
             result["material"] = mat
             mesh_obj = mesh.build_mesh_object(pred, f"{name} Mesh", step=mesh_step,
                                               max_stretch=max_stretch, material=mat, created=created,
-                                              geo=geo)
+                                              geo=geo, prebuilt=pre.mesh if pre is not None else None)
             rig.attach(mesh_obj, rig_obj, coll)
             result["mesh"] = mesh_obj
         # Provenance on the rig, for scripts and for the user.
@@ -274,11 +291,30 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
         rig.set_render_size(scene, pred.width, pred.height)
         if "camera" in result and scene.camera is None:
             scene.camera = result["camera"]
+        if pre is not None:
+            # Prebuilt parts this build did not use (a prediction with invalid pixels, say).
+            pre.discard([p for p, used in (("image", img), ("mesh", result.get("mesh") and result["mesh"].data),
+                                           ("cloud", result.get("points")))
+                         if getattr(pre, p) is not None and getattr(pre, p) != used])
         report("build", 1.0)
         return result
     except BaseException:
         remove_ids(created)
         raise
+
+
+def _adopt(prebuilt, pred: Prediction, mesh_step: int, points_step: int):
+    """`prebuilt` when it was made for this prediction's image and grid and is intact; else it is
+    removed and None returned."""
+    if prebuilt is None:
+        return None
+    if prebuilt.alive() and prebuilt.matches(pred.height, pred.width, mesh_step, points_step):
+        return prebuilt
+    try:
+        prebuilt.discard()
+    except ReferenceError:
+        pass
+    return None
 
 
 # -- worker side -------------------------------------------------------------------------------------
@@ -389,6 +425,8 @@ class ReconstructJob:
         self._phase = ""            # which reply is awaited: "hello", "load" or "predict"
         self.timings: dict[str, float] = {}
         self._t0 = time.perf_counter()
+        self.prebuilt = None            # prebuild.Prebuilt, made while the network runs
+        self.prebuild_error: str | None = None
 
     # -- preparation -------------------------------------------------------------------------------
     def _prepare_request(self) -> dict:
@@ -412,7 +450,8 @@ class ReconstructJob:
             np.save(rays_arg, rays)
         out = os.path.join(self.tmpdir, "prediction.npz")
         return {"cmd": "predict", "image": image_arg, "camera": self.camera_dict, "rays": rays_arg,
-                "resolution_level": self.resolution_level, "out": out}
+                "resolution_level": self.resolution_level, "out": out,
+                "decoded": os.path.join(self.tmpdir, "decoded.npy")}
 
     def _set_progress(self, stage: str, fraction: float) -> None:
         self.stage, self.fraction = stage, float(fraction)
@@ -421,6 +460,36 @@ class ReconstructJob:
     def _on_event(self, msg: dict) -> None:
         if msg.get("event") == "progress":
             self._set_progress(str(msg.get("stage", "")), float(msg.get("fraction", 0.0)))
+        elif msg.get("event") == "image" and self.request is not None:
+            self._prebuild(msg.get("path"))
+
+    def _prebuild(self, path: Any) -> None:
+        """The worker has decoded the image and starts its network: build what does not need the
+        prediction now (see prebuild.py). Any problem here only costs the overlap: the build
+        after the prediction then makes everything itself."""
+        from .prebuild import prebuild
+        if self.prebuilt is not None or path != self.request.get("decoded"):
+            return
+        t = time.perf_counter()
+        try:
+            pixels = np.load(path, allow_pickle=False)
+            h, w = pixels.shape[:2]
+            # The user's own datablock is shown when it has the decoded size (see _reusable_image).
+            reuse = self.datablock is not None and tuple(self.datablock.size) == (w, h)
+            self.prebuilt = prebuild(pixels, self.name, self.outputs, mesh_step=self.mesh_step,
+                                     points_step=self.points_step, pack_image=not reuse)
+        except Exception as exc:   # noqa: BLE001  (any failure just means no head start)
+            self.prebuild_error = f"{type(exc).__name__}: {exc}"
+            self.prebuilt = None
+        self.timings["prebuild"] = time.perf_counter() - t
+
+    def _discard_prebuilt(self) -> None:
+        if self.prebuilt is not None:
+            try:
+                self.prebuilt.discard()
+            except ReferenceError:
+                pass
+            self.prebuilt = None
 
     # -- blocking ----------------------------------------------------------------------------------
     def run(self) -> dict[str, bpy.types.ID]:
@@ -571,7 +640,8 @@ class ReconstructJob:
                 self.prediction, self.name, self.outputs, scene=self.scene, mesh_step=self.mesh_step,
                 points_step=self.points_step, max_stretch=self.max_stretch, image=self._reusable_image(),
                 progress=self.progress, metadata=meta, exact_rig=self.exact_rig,
-                ray_map_dir=self.ray_map_dir)
+                ray_map_dir=self.ray_map_dir, prebuilt=self.prebuilt)
+            self.prebuilt = None   # owned (used or removed) by the build, also when it failed
             self.timings["build"] = time.perf_counter() - t
             self.timings["total"] = time.perf_counter() - self._t0
             self.state = "done"
@@ -589,6 +659,7 @@ class ReconstructJob:
         return img if tuple(img.size) == (self.prediction.width, self.prediction.height) else None
 
     def _cleanup(self) -> None:
+        self._discard_prebuilt()
         if self.tmpdir:
             shutil.rmtree(self.tmpdir, ignore_errors=True)
             self.tmpdir = None

@@ -1,7 +1,8 @@
 """Fake `python -m model.worker` for tests: the real protocol, a synthetic prediction.
 
 Behaviour is steered by the request contents (and FAKE_NO_TORCH in the environment):
-image path containing "crash" → the process dies mid-request; "slow" → predict takes 60 s;
+image path containing "crash" → the process dies mid-request ("late-crash": after the "image"
+event); "slow" → predict takes 60 s (after the "image" event);
 "bad" → a one-line error reply; weights "missing" → load error. Every request is appended as
 JSON to $FAKE_LOG when set. The prediction: pinhole rays (or the given rays .npy), distance
 2 + col/W, the image from a .npy (else an 8×6 gradient).
@@ -21,12 +22,10 @@ def reply(msg):
 
 def predict(req):
     image = req["image"]
-    if "crash" in image:
+    if "crash" in image and "late-crash" not in image:
         sys.stderr.write("fake worker: Segmentation fault in the network\n")
         sys.stderr.flush()
         os._exit(139)
-    if "slow" in image:
-        time.sleep(60)
     if "bad" in image:
         return {"ok": False, "error": f"{image}: cannot identify image file"}
     if image.endswith(".npy"):
@@ -35,6 +34,15 @@ def predict(req):
         u, v = np.meshgrid(np.arange(8), np.arange(6))
         img = np.stack([u * 30, v * 40, np.zeros_like(u)], -1).astype(np.uint8)
     h, w = img.shape[:2]
+    if req.get("decoded"):
+        np.save(req["decoded"], img)
+        reply({"id": req["id"], "event": "image", "path": req["decoded"], "size": [w, h]})
+    if "late-crash" in image:
+        sys.stderr.write("fake worker: Segmentation fault in the network\n")
+        sys.stderr.flush()
+        os._exit(139)
+    if "slow" in image:
+        time.sleep(60)
     reply({"id": req["id"], "event": "progress", "stage": "network", "fraction": 0.5})
     if req.get("rays"):
         rays = np.load(req["rays"]).astype(np.float32)
