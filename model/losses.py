@@ -179,15 +179,21 @@ def fov_loss(pred_hfov: torch.Tensor, gt_rays: torch.Tensor, max_target: float |
 def total_loss(out: dict[str, torch.Tensor], gt_rays: torch.Tensor, gt_distance: torch.Tensor,
                mask: torch.Tensor | None = None, weights: dict[str, float] | None = None,
                quantile: float = 0.1, polar_weight: float = 3.0, alpha: float = 0.7,
-               fov_max: float | None = None) -> dict[str, torch.Tensor]:
+               fov_max: float | None = None, camera_max: float | None = None) -> dict[str, torch.Tensor]:
     """{"loss", "depth", "camera", "confidence"} for network outputs `out` (rays, distance,
     confidence at the network size). The camera term covers every pixel with a finite GT ray
     (sky included); the distance terms need `mask` and a finite positive GT distance. A "fov"
-    weight > 0 (not an official term) adds `fov_loss` on `out["intrinsics"]`."""
+    weight > 0 (not an official term) adds `fov_loss` on `out["intrinsics"]`. `camera_max`
+    (radians, not official): samples whose GT horizontal FoV is wider get neither camera term."""
     w = dict(WEIGHTS, **(weights or {}))
+    camera_mask = None
+    if camera_max is not None:
+        keep = torch.nan_to_num(rays_hfov(gt_rays.detach()), nan=0.0) <= camera_max
+        camera_mask = keep.view(-1, 1, 1).expand(gt_rays.shape[0], *gt_rays.shape[2:])
+        fov_max = camera_max if fov_max is None else min(fov_max, camera_max)
     terms = {
         "depth": distance_loss(out["distance"], gt_distance, mask, quantile),
-        "camera": camera_loss(out["rays"], gt_rays, None, polar_weight, alpha),
+        "camera": camera_loss(out["rays"], gt_rays, camera_mask, polar_weight, alpha),
         "confidence": confidence_loss(out["confidence"], out["distance"], gt_distance, mask),
     }
     names = ["depth", "camera", "confidence"]

@@ -77,6 +77,7 @@ class TrainConfig:
     zoom: tuple = (1.0, 1.4)
     full_view: float = 0.3
     fov_max_deg: float | None = None        # the FoV term skips samples wider than this
+    camera_max_deg: float | None = None     # both camera terms skip samples wider than this
     mix_aspects: float = 0.0                # fraction of batches mixing all samples, cropped to one shape
     hflip: float = 0.5
     jitter: float = 0.3
@@ -360,6 +361,10 @@ def _fov_max(cfg: TrainConfig) -> float | None:
     return None if cfg.fov_max_deg is None else math.radians(cfg.fov_max_deg)
 
 
+def _camera_max(cfg: TrainConfig) -> float | None:
+    return None if cfg.camera_max_deg is None else math.radians(cfg.camera_max_deg)
+
+
 def _accumulate(net: UniK3D, batches: Batcher | Prefetcher, device: torch.device, amp, p_gt: float,
                 cfg: TrainConfig) -> tuple[dict[str, torch.Tensor], bool]:
     """Forward + backward of `cfg.accum` batches (gradients summed, each loss / accum).
@@ -373,7 +378,8 @@ def _accumulate(net: UniK3D, batches: Batcher | Prefetcher, device: torch.device
             pred = forward_train(net, batch["image"], batch["rays"], use_gt, cfg.detach_rays, cfg.token_grad)
         pred = {k: v.float() for k, v in pred.items()}
         terms = losses.total_loss(pred, batch["rays"], batch["distance"], batch["mask"],
-                                  cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg))
+                                  cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg),
+                                  camera_max=_camera_max(cfg))
         for k, v in terms.items():
             total[k] = total.get(k, 0.0) + v.detach() / cfg.accum
         if not bool(torch.isfinite(terms["loss"])):
@@ -407,7 +413,8 @@ def validate(net: UniK3D, ema: EMA | None, examples: list[dict], device: torch.d
         batch = {k: v.to(device) for k, v in ex.items()}
         pred = forward_train(scored, batch["image"])
         terms = losses.total_loss({k: v.float() for k, v in pred.items()}, batch["rays"], batch["distance"],
-                                  batch["mask"], cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg))
+                                  batch["mask"], cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg),
+                                  camera_max=_camera_max(cfg))
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) / len(examples)
     if scored is net and was_training:
@@ -603,6 +610,8 @@ def add_arguments(parser: argparse.ArgumentParser, defaults: TrainConfig) -> Non
     a("--fov-weight", type=float, help="weight of the auxiliary FoV term (not in the paper; default 0 = off)")
     a("--fov-max-deg", type=float, help="the FoV term leaves out samples wider than this (e.g. 350 to leave "
       "panoramas to the ray loss); default: none left out")
+    a("--camera-max-deg", type=float, help="samples wider than this get no camera loss (ray and FoV terms; "
+      "e.g. 350: panoramas train distances only); default: none left out")
     a("--token-grad", type=float, help=f"gradient scale into the class tokens (default {defaults.token_grad})")
     a("--gt-tau", type=float, help="GT-ray curriculum p = 1 - tanh(step/tau); 0 = off (default steps/2)")
     a("--freeze-encoder-norm", dest="freeze_encoder_norm", action="store_const", const=True,

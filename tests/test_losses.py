@@ -199,3 +199,19 @@ def test_fov_term_pulls_the_predicted_fov_toward_the_gt_in_logit_space():
     t = losses.total_loss(out, gt, torch.ones(2, 1, 12, 16), weights={"fov": 2.0})
     assert float(t["loss"]) == pytest.approx(float(t["depth"] + t["camera"] + 0.1 * t["confidence"]
                                                    + 2.0 * t["fov"]), rel=1e-6)
+
+
+def test_camera_max_leaves_wide_samples_out_of_both_camera_terms():
+    narrow, wide = _pinhole_rays(12, 24, 60.0), _equirect_rays(12, 24)
+    gt = torch.cat([narrow, wide])
+    pred_rays = torch.cat([narrow, narrow])          # right for the photo, wrong for the panorama
+    k = torch.tensor([[math.radians(60.0)] * 4, [math.radians(60.0)] * 4])
+    out = {"rays": pred_rays, "distance": torch.ones(2, 1, 12, 24), "confidence": torch.zeros(2, 1, 12, 24),
+           "intrinsics": k}
+    dist = torch.ones(2, 1, 12, 24)
+    both = losses.total_loss(out, gt, dist, weights={"fov": 1.0})
+    photo_only = losses.total_loss(out, gt, dist, weights={"fov": 1.0}, camera_max=math.radians(350.0))
+    assert float(both["camera"]) > 0.5 and float(both["fov"]) > 1.0
+    assert float(photo_only["camera"]) == pytest.approx(FLOOR, abs=1e-4)
+    assert float(photo_only["fov"]) == pytest.approx(0.0, abs=0.02)
+    assert float(photo_only["depth"]) == pytest.approx(float(both["depth"]))   # distances still count
