@@ -3,11 +3,9 @@
 #
 #   scripts/train_demo.sh [DATA_DIR] [RUN_DIR]      (defaults: data/, out/train_demo/)
 #
-# Everything runs on the CPU. On the 2 shared cores it was made on, the data took ~1 h per set of
-# 1,500 samples and the training ~63 min; the numbers in model/weights_demo/README.md come from
-# exactly these commands. The original run started training while train_a was still being
-# rendered (each invocation re-scans the folder: 199, 763, then all 1,500 samples), so a rerun
-# on the finished folder will not repeat it bit for bit, only in kind.
+# Everything runs on the CPU. On the 2 cores it was made on, the data took ~1 h per set of 1,500
+# samples and the training ~45 min; the numbers in model/weights_demo/README.md come from exactly
+# these commands.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -22,17 +20,15 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
   $PY -m unik3d_blender.synth --out "$DATA/val" --count 120 --seed 99 --size 160x120 --threads 1
 
 # 2. Training from scratch: a ViT-Tiny-width encoder (C=192, 8 blocks, 3 heads) and a D=96
-#    decoder, 4:3 and 2:1 (panorama) buckets at ~9,500 pixels, batch 4, AdamW lr 3e-4 (warm-up
-#    100, cosine), EMA 0.995, fp16 export. Four invocations, as in the original run: the total
-#    was raised from 1,200 to 1,800 steps at step 250 and to 3,000 at step 700 as the shared CPU
-#    turned out faster than planned, and the class-token gradient scale went from the paper's 0.1
-#    to 1.0 at step 700 (the camera loss had plateaued; it did not help, see the model card).
-$PY -m model.train --data "$DATA/train_a" --out "$RUN" --arch c192-l8-h3-d96 --size 112x84,140x70 \
-  --batch 4 --steps 1200 --lr 3e-4 --encoder-lr 3e-4 --warmup 100 --ema 0.995 --threads 2 \
-  --log-every 10 --save-every 100 --save-fp16 --demo --seed 0 --stop-at 250
-$PY -m model.train --out "$RUN" --resume --steps 1800 --stop-at 700
-$PY -m model.train --out "$RUN" --resume --steps 3000 --token-grad 1.0 --stop-at 1000
-$PY -m model.train --out "$RUN" --resume --steps 3000
+#    decoder at 112x84, batch 4, AdamW lr 3e-4 (warm-up 300, cosine), EMA 0.999, fp16 export.
+#    Pinhole and fisheye samples only: with the panoramas in the batches, this small
+#    from-scratch camera head settles on one FoV for every image (model card, "What we
+#    found"). Full gradient into the class tokens (--token-grad 1.0) and the auxiliary FoV term
+#    (--fov-weight 1.0), both our additions to the paper's recipe for this case.
+$PY -m model.train --data "$DATA/train_a" --groups pinhole,fisheye --out "$RUN" --arch c192-l8-h3-d96 \
+  --size 112x84 --batch 4 --steps 12500 --lr 3e-4 --encoder-lr 3e-4 --warmup 300 --ema 0.999 \
+  --threads 2 --log-every 100 --save-every 1000 --save-fp16 --demo --seed 0 --token-grad 1.0 \
+  --fov-weight 1.0
 
 # 3. Held-out evaluation next to the constant baseline (mean camera, mean distance of train_a).
 $PY -m model.evaluate --weights "$RUN" --baseline "$DATA/train_a" --data "$DATA/val" \
