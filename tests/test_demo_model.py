@@ -3,12 +3,10 @@ says it is a demo, and gives finite, unit-ray, plausible-camera predictions on t
 pinhole sample.
 
 The hFoV band comes from the demo model's measured held-out evaluation (model card,
-model/weights_demo/README.md). This demo did NOT learn the camera: on the 40 held-out pinhole
-samples it predicted 116.9-156.7 deg whatever the true hFoV (30-120 deg), so a band around the
-truth would be a test it fails by design. The band is therefore the measured range of its
-pinhole predictions widened by 10 %: it pins the shipped model's behaviour (a broken export, a
-wrong dtype or shuffled tensors moves it), not its accuracy. Tighten it to the truth +- the
-measured error when a demo model that learns the camera is shipped.
+model/weights_demo/README.md): on the 40 held-out pinhole samples it predicted 49.7-109.2 deg
+(true 30-120 deg, median error 32 %), widened here by 10 %. It excludes the ~150 deg the
+previous demo predicted for everything, and any broken export, wrong dtype or shuffled tensors;
+the sample itself (73.7 deg) measured 81.6 deg.
 """
 from __future__ import annotations
 
@@ -26,7 +24,7 @@ SAMPLE_CAMERA = ROOT / "samples" / "room_camera.json"
 
 # Range of the demo's predicted hFoV on the 40 held-out pinhole samples (seed 99), deg,
 # from model/weights_demo/README.md, widened by 10 %.
-MEASURED_PINHOLE_HFOV_DEG = (116.9, 156.7)
+MEASURED_PINHOLE_HFOV_DEG = (49.7, 109.2)
 HFOV_BAND_DEG = (MEASURED_PINHOLE_HFOV_DEG[0] / 1.1, MEASURED_PINHOLE_HFOV_DEG[1] * 1.1)
 
 pytestmark = pytest.mark.skipif(not (DEMO / "model.safetensors").is_file(),
