@@ -291,10 +291,12 @@ def test_cancel_kills_the_worker_and_builds_nothing(user_scene, fake_worker, tmp
     job.start()
     proc = job.worker.proc
     t = time.time()
-    while job.poll() == "loading" and time.time() - t < 10:
+    # Until the worker has decoded the image and the head start is built (prebuild.py) …
+    while job.prebuilt is None and time.time() - t < 10:
+        job.poll()
         time.sleep(0.01)
-    assert job.state == "predicting"
-    job.cancel()
+    assert job.state == "predicting" and job.prebuilt is not None
+    job.cancel()   # … which the cancel removes with the rest
     assert proc.wait(timeout=5) is not None and job.state == "cancelled"
     assert snapshot() == before
     with pytest.raises(AddonError, match="not ready"):
@@ -508,18 +510,3 @@ def test_the_job_prebuilds_while_the_network_runs_and_a_crash_then_leaves_nothin
     made = job.run()
     assert "prebuild" in job.timings and job.prebuild_error is None
     assert made["mesh"].data.name == "good Mesh" and len(made["points"].data.points) == 8 * 6
-
-
-def test_cancel_after_the_prebuild_removes_it(user_scene, fake_worker, tmp_path):
-    slow = tmp_path / "slow.png"
-    slow.write_bytes(b"x")
-    before = snapshot()
-    job = reconstruct.ReconstructJob(str(slow))
-    job.start()
-    t = time.time()
-    while job.prebuilt is None and time.time() - t < 10:
-        job.poll()
-        time.sleep(0.01)
-    assert job.prebuilt is not None and job.state == "predicting"
-    job.cancel()
-    assert snapshot() == before
