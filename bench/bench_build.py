@@ -115,7 +115,7 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2) -> None:
         t0 = time.perf_counter()
         reconstruct.reconstruct_image(str(warm), weights=weights, resolution_level=level)
         print(f"pipeline: worker start + weight load + tiny image: {time.perf_counter() - t0:.1f} s (not counted)")
-        ratios = []
+        ratios, totals, alones = [], [], []
         for run in range(runs):
             stamps: dict[str, float] = {}
 
@@ -143,6 +143,8 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2) -> None:
             n_mesh = len(made["mesh"].data.vertices)
             overhead = total - model_alone
             ratios.append(overhead / model_alone)
+            totals.append(total)
+            alones.append(model_alone)
             numpy_phase = stamps["build:0"] - stamps["write:1"]
             blender_phase = stamps["build:1"] - stamps["build:0"]
             print(f"pipeline run {run + 1}, 1 MP ({1155 * 866:,} px, level {level}): total {total:.2f} s, "
@@ -152,9 +154,13 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2) -> None:
                   f"{job.timings['build']:.2f} s incl. camera fit ({n_mesh:,} mesh vertices; npz read + "
                   f"fit + arrays {numpy_phase:.2f} s, Blender data {blender_phase:.2f} s) -> overhead "
                   f"{overhead:.2f} s = {100 * overhead / model_alone:.1f} %")
-        best = min(ratios)
-        print(f"pipeline overhead over model time: best {100 * best:.1f} %, worst {100 * max(ratios):.1f} % "
-              f"of {runs} runs (goal <= 10 %) -> {'OK' if best <= 0.10 else 'OVER'}")
+        # The model time alone varies by ±10 % between runs here, so the headline figure compares
+        # medians rather than picking the luckiest run.
+        median = (float(np.median(totals)) - float(np.median(alones))) / float(np.median(alones))
+        print(f"pipeline overhead over model time: median {100 * median:.1f} % (median total "
+              f"{np.median(totals):.2f} s vs median model time {np.median(alones):.2f} s; per run "
+              f"{min(ratios) * 100:.1f}-{max(ratios) * 100:.1f} %) of {runs} runs (goal <= 10 %) -> "
+              f"{'OK' if median <= 0.10 else 'OVER'}")
     finally:
         worker_client.shutdown_all()
         import shutil
