@@ -431,9 +431,9 @@ class Batcher:
     panorama shapes and photos at photo shapes.
 
     With `mix` > 0, that fraction of the batches is filled from every sample instead, each
-    cropped to the batch's shape (a 4:3 window of a panorama, a 2:1 band of a photo): then
-    the image shape alone no longer tells the camera apart, which a small model trained from
-    scratch otherwise learns instead of the content (its FoV then follows the shape only)."""
+    cropped to the batch's shape (a 4:3 window of a panorama, a 2:1 band of a photo), so that
+    a batch's gradient compares cameras of one shape rather than pushing all of them one way.
+    (It did not rescue the demo model's camera head; see model/weights_demo/README.md.)"""
 
     def __init__(self, samples: SampleSet, sizes: Sequence[tuple[int, int]], batch_size: int,
                  aug: Augment, seed: int = 0, mix: float = 0.0) -> None:
