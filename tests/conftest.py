@@ -14,6 +14,27 @@ SHARED = Path(os.environ.get("UNIK3D_SHARED", ROOT.parent / "shared" / "unik3d")
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+PY42 = ROOT / ".venv42" / "bin" / "python"   # bpy 4.2 LTS, made by scripts/setup42.sh
+
+
+@pytest.fixture(scope="session")
+def run42():
+    """Runs a script in Blender 4.2 LTS (`.venv42`) as `python -c SCRIPT ROOT ARGS...` and returns
+    the JSON it printed after "RESULT "; skips when the venv is absent."""
+    import json
+    import subprocess
+    if not PY42.exists():
+        pytest.skip(".venv42 not found: run scripts/setup42.sh to test Blender 4.2")
+
+    def run(script: str, *args: str, env: dict | None = None) -> dict:
+        res = subprocess.run([str(PY42), "-c", script, str(ROOT), *args], capture_output=True,
+                             text=True, timeout=300, cwd=ROOT, env=env)
+        lines = [line for line in res.stdout.splitlines() if line.startswith("RESULT ")]
+        assert res.returncode == 0 and lines, res.stdout[-3000:] + res.stderr[-3000:]
+        return json.loads(lines[-1][len("RESULT "):])
+
+    return run
+
 
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:

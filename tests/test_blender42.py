@@ -2,8 +2,8 @@
 reconstruction (mesh, point cloud through Geometry Nodes "Mesh to Points", camera) where the rays
 say, and the extension zip validates and installs there.
 
-Runs in a subprocess with `.venv42/bin/python` (bpy 4.2, made by `scripts/setup42.sh`); skipped
-when that venv is absent.
+Runs in a subprocess with `.venv42/bin/python` (bpy 4.2, made by `scripts/setup42.sh`; the
+`run42` fixture in conftest.py); skipped when that venv is absent.
 """
 from __future__ import annotations
 
@@ -17,16 +17,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PY42 = ROOT / ".venv42" / "bin" / "python"
-
-
-def _run42(script: str, *args: str, env: dict | None = None) -> dict:
-    if not PY42.exists():
-        pytest.skip(".venv42 not found: run scripts/setup42.sh to test Blender 4.2")
-    res = subprocess.run([str(PY42), "-c", script, str(ROOT), *args], capture_output=True, text=True,
-                         timeout=300, cwd=ROOT, env=env)
-    lines = [line for line in res.stdout.splitlines() if line.startswith("RESULT ")]
-    assert res.returncode == 0 and lines, res.stdout[-3000:] + res.stderr[-3000:]
-    return json.loads(lines[-1][len("RESULT "):])
 
 
 _BUILD = r'''
@@ -122,8 +112,8 @@ print("RESULT " + json.dumps(r))
 '''
 
 
-def test_registers_and_builds_in_blender_42() -> None:
-    r = _run42(_BUILD)
+def test_registers_and_builds_in_blender_42(run42) -> None:
+    r = run42(_BUILD)
     assert r["version"][:2] == [4, 2]
     assert {"reconstruct_image", "check_worker", "download_weights", "reconstruct_strip"} <= set(r["ops"])
     assert r["prefs_registered"] and r["import_menu"]
@@ -176,9 +166,7 @@ def _extension_helpers():
     return module
 
 
-def test_zip_validates_and_installs_in_blender_42(tmp_path: Path) -> None:
-    if not PY42.exists():
-        pytest.skip(".venv42 not found: run scripts/setup42.sh to test Blender 4.2")
+def test_zip_validates_and_installs_in_blender_42(tmp_path: Path, run42) -> None:
     helpers = _extension_helpers()
     src = helpers._clean_copy(tmp_path / "src")
     out = tmp_path / "dist"
@@ -194,7 +182,7 @@ def test_zip_validates_and_installs_in_blender_42(tmp_path: Path) -> None:
     user = tmp_path / "user42"
     user.mkdir()
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(user))
-    r = _run42(_INSTALL, str(zip_path), env=env)
+    r = run42(_INSTALL, str(zip_path), env=env)
     assert r["install"] == ["FINISHED"] and r["enabled"]
     assert {"reconstruct_image", "check_worker", "download_weights", "reconstruct_strip"} <= set(r["ops"])
     assert r["ops_after_disable"] == []

@@ -161,22 +161,12 @@ print("RESULT " + json.dumps(out))
 '''
 
 
-def test_blender42_renders_the_same_cameras():
+def test_blender42_renders_the_same_cameras(run42):
     """The parametric fallback is what Blender 4.2 LTS renders too (bpy 4.2 in .venv42)."""
     import json
-    import subprocess
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    py42 = root / ".venv42" / "bin" / "python"
-    if not py42.exists():
-        pytest.skip(".venv42 not found: run scripts/setup42.sh to test Blender 4.2")
     names = ("persp_vertical_fit", "equidistant", "polynomial", "equirectangular")
     cases = {n: CAMERAS[n] for n in names}
-    res = subprocess.run([str(py42), "-c", _RENDER42, str(root), json.dumps(cases)],
-                         capture_output=True, text=True, timeout=300, cwd=root)
-    lines = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert res.returncode == 0 and lines, res.stdout[-2000:] + res.stderr[-2000:]
-    out = json.loads(lines[-1][len("RESULT "):])
+    out = run42(_RENDER42, json.dumps(cases))
     assert out["version"][:2] == [4, 2]
     for name in names:
         kind, reported, rendered, agree = out[name]

@@ -453,8 +453,7 @@ def test_a_build_from_a_prebuild_makes_what_a_plain_build_makes(bpy_fresh, holes
     compare(plain, fast)
     if not holes:   # the prebuilt ones were used, under the build's names
         assert fast["mesh"].data == pre_mesh and fast["points"] == pre_cloud
-        assert fast["mesh"].data.name == "fast Mesh" and "unik3d_grid" not in fast["mesh"].data
-        assert fast["points"].name == "fast Points" and "unik3d_grid" not in fast["points"]
+        assert fast["mesh"].data.name == "fast Mesh" and fast["points"].name == "fast Points"
 
 
 def test_a_prebuild_for_another_image_size_or_grid_is_removed(bpy_fresh):

@@ -487,18 +487,8 @@ print("RESULT " + json.dumps(r))
 '''
 
 
-def test_blender_42_stays_parametric_and_refuses_always():
-    import subprocess
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    py42 = root / ".venv42" / "bin" / "python"
-    if not py42.exists():
-        pytest.skip(".venv42 not found: run scripts/setup42.sh to test Blender 4.2")
-    res = subprocess.run([str(py42), "-c", _RIG42, str(root)], capture_output=True, text=True,
-                         timeout=300, cwd=root)
-    lines = [line for line in res.stdout.splitlines() if line.startswith("RESULT ")]
-    assert res.returncode == 0 and lines, res.stdout[-3000:] + res.stderr[-3000:]
-    r = json.loads(lines[-1][len("RESULT "):])
+def test_blender_42_stays_parametric_and_refuses_always(run42):
+    r = run42(_RIG42)
     assert r["version"][:2] == [4, 2]
     assert {"camera_use_exact", "camera_use_parametric", "export_camera_json"} <= set(r["ops"])
     assert r["type"] != "CUSTOM" and not r["exact"] and r["fan"] == "MESH"

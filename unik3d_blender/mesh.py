@@ -247,9 +247,7 @@ def topology_mesh(name: str, height: int, width: int, step: int) -> bpy.types.Me
     topo = full_grid_topology(gh, gw) if gh > 1 and gw > 1 else {"triangles": np.zeros((0, 3), np.int32)}
     pix_rows = np.repeat(rows.astype(np.int32), gw)
     pix_cols = np.tile(cols.astype(np.int32), gh)
-    mesh = _mesh_with_topology(name, gh * gw, topo, pix_rows, pix_cols, width, height)
-    mesh["unik3d_grid"] = [int(height), int(width), int(step)]
-    return mesh
+    return _mesh_with_topology(name, gh * gw, topo, pix_rows, pix_cols, width, height)
 
 
 def fill_mesh(mesh: bpy.types.Mesh, geo: dict[str, np.ndarray]) -> None:
@@ -348,14 +346,14 @@ def build_mesh_object(pred: Prediction, name: str, *, step: int | None = None,
     step = int(step) if step else auto_step(pred.height, pred.width)
     if geo is None:
         geo = grid_geometry(pred, step, topology=prebuilt is None)
-    if prebuilt is not None and geo["full_grid"] and "triangles" not in geo:
+    if prebuilt is not None and geo["full_grid"]:
         mesh = prebuilt
         mesh.name = name
-        del mesh["unik3d_grid"]
         fill_mesh(mesh, geo)
     else:
-        if "triangles" not in geo:
-            geo = grid_geometry(pred, step)
+        if "triangles" not in geo:   # a full grid computed for a prebuild that did not fit
+            gh, gw = len(sample_indices(pred.height, step)), len(sample_indices(pred.width, step))
+            geo = {**geo, **full_grid_topology(gh, gw)}
         mesh = new_mesh(name, geo, pred.width, pred.height)
         created.append(mesh)
     if material is not None:

@@ -105,8 +105,8 @@ def point_colors(image: np.ndarray | None, n: int) -> np.ndarray:
     return color
 
 
-def _points_node_group(name: str, material: bpy.types.Material | None) -> bpy.types.NodeTree:
-    """4.2 path: Mesh to Points with the stored radius, then the material."""
+def _points_node_group(name: str) -> bpy.types.NodeTree:
+    """4.2 path: Mesh to Points with the stored radius, then the material (`_set_material`)."""
     tree = bpy.data.node_groups.new(name, "GeometryNodeTree")
     tree.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     tree.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
@@ -118,7 +118,6 @@ def _points_node_group(name: str, material: bpy.types.Material | None) -> bpy.ty
     to_points = nodes.new("GeometryNodeMeshToPoints")
     to_points.mode = "VERTICES"
     set_mat = nodes.new("GeometryNodeSetMaterial")
-    set_mat.inputs["Material"].default_value = material
     links.new(gin.outputs[0], to_points.inputs["Mesh"])
     links.new(radius.outputs["Attribute"], to_points.inputs["Radius"])
     links.new(to_points.outputs["Points"], set_mat.inputs["Geometry"])
@@ -140,20 +139,24 @@ def build_points_object(pred: Prediction, name: str, *, step: int = 1,
     if prebuilt is not None and arrays["full_grid"]:
         obj = prebuilt
         obj.name = obj.data.name = name
-        del obj["unik3d_grid"]
-        fill_cloud(obj.data, arrays)
-        if material is not None:
-            obj.data.materials.append(material)
-            tree = obj.modifiers["UniK3D Points"].node_group if "UniK3D Points" in obj.modifiers else None
-            if tree is not None:
-                node = next(n for n in tree.nodes if n.bl_idname == "GeometryNodeSetMaterial")
-                node.inputs["Material"].default_value = material
-        return obj
-    if arrays["color"] is None:
-        arrays = cloud_arrays(pred, step)
-    obj = _new_cloud_object(name, len(arrays["positions"]), arrays["color"], int(step), material, created)
+    else:
+        if arrays["color"] is None:   # a full grid computed for a prebuild that did not fit
+            image = None if pred.image is None else pred.image[arrays["rows"], arrays["cols"]]
+            arrays = {**arrays, "color": point_colors(image, len(arrays["positions"]))}
+        obj = _new_cloud_object(name, len(arrays["positions"]), arrays["color"], int(step), created)
     fill_cloud(obj.data, arrays)
+    if material is not None:
+        _set_material(obj, material)
     return obj
+
+
+def _set_material(obj: bpy.types.Object, material: bpy.types.Material) -> None:
+    """The cloud's material: on its data, and in 4.2 also in the Mesh to Points node group."""
+    obj.data.materials.append(material)
+    mod = obj.modifiers.get("UniK3D Points")
+    if mod is not None and mod.node_group is not None:
+        node = next(n for n in mod.node_group.nodes if n.bl_idname == "GeometryNodeSetMaterial")
+        node.inputs["Material"].default_value = material
 
 
 def prebuilt_cloud(name: str, image: np.ndarray, step: int, created: list) -> bpy.types.Object:
@@ -163,9 +166,7 @@ def prebuilt_cloud(name: str, image: np.ndarray, step: int, created: list) -> bp
     h, w = image.shape[:2]
     rows, cols = sample_indices(h, step), sample_indices(w, step)
     pixels = _subsample(image, rows, cols, step).reshape(-1, 3)
-    obj = _new_cloud_object(name, len(pixels), point_colors(pixels, len(pixels)), int(step), None, created)
-    obj["unik3d_grid"] = [int(h), int(w), int(step)]
-    return obj
+    return _new_cloud_object(name, len(pixels), point_colors(pixels, len(pixels)), int(step), created)
 
 
 def fill_cloud(data, arrays: dict[str, np.ndarray]) -> None:
@@ -177,8 +178,7 @@ def fill_cloud(data, arrays: dict[str, np.ndarray]) -> None:
     data.update_tag()
 
 
-def _new_cloud_object(name: str, n: int, color: np.ndarray, step: int,
-                      material: bpy.types.Material | None, created: list) -> bpy.types.Object:
+def _new_cloud_object(name: str, n: int, color: np.ndarray, step: int, created: list) -> bpy.types.Object:
     """A cloud object of n points at the origin with their colours (and zero radius, confidence
     and distance, so that every attribute exists before a conversion)."""
     mesh = bpy.data.meshes.new(name)
@@ -191,9 +191,7 @@ def _new_cloud_object(name: str, n: int, color: np.ndarray, step: int,
     created.append(obj)
     obj["unik3d_points_step"] = int(step)
     if not compat.HAS_POINTCLOUD_CONVERT:
-        if material is not None:
-            mesh.materials.append(material)
-        tree = _points_node_group(f"{name} Points", material)
+        tree = _points_node_group(f"{name} Points")
         created.append(tree)
         mod = obj.modifiers.new("UniK3D Points", "NODES")
         mod.node_group = tree
@@ -224,6 +222,4 @@ def _new_cloud_object(name: str, n: int, color: np.ndarray, step: int,
     for junk in [a.name for a in cloud.attributes if a.name.startswith(".select")]:
         cloud.attributes.remove(cloud.attributes[junk])
     cloud.name = name
-    if material is not None:
-        cloud.materials.append(material)
     return obj

@@ -187,6 +187,7 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
     `prebuild.Prebuilt` made from the same image while the network ran; this build owns it from
     here on (uses what fits, removes the rest, and all of it on failure)."""
     from . import materials, mesh, points, rig
+    from .prebuild import PARTS
 
     outputs = check_outputs(outputs)
     exact_rig = rig.check_exact_rig(exact_rig)
@@ -234,11 +235,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
     try:
         report("build", 0.0)
         img = image
-        if pre is not None and pre.image is not None:
-            if img is None and pred.image is not None:
-                img = pre.image
-            else:
-                pre.discard(["image"])
+        if img is None and pre is not None and pre.image is not None:
+            img = pre.image
         if img is None and pred.image is not None:
             img = materials.new_image(name, pred.image)
             created.append(img)
@@ -292,10 +290,10 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
         if "camera" in result and scene.camera is None:
             scene.camera = result["camera"]
         if pre is not None:
-            # Prebuilt parts this build did not use (a prediction with invalid pixels, say).
-            pre.discard([p for p, used in (("image", img), ("mesh", result.get("mesh") and result["mesh"].data),
-                                           ("cloud", result.get("points")))
-                         if getattr(pre, p) is not None and getattr(pre, p) != used])
+            # Prebuilt parts this build did not use (the user's own image shown, a prediction
+            # with invalid pixels, ...).
+            used = [img, result.get("points"), result["mesh"].data if "mesh" in result else None]
+            pre.discard([p for p in PARTS if getattr(pre, p) is not None and getattr(pre, p) not in used])
         report("build", 1.0)
         return result
     except BaseException:
@@ -310,10 +308,7 @@ def _adopt(prebuilt, pred: Prediction, mesh_step: int, points_step: int):
         return None
     if prebuilt.alive() and prebuilt.matches(pred.height, pred.width, mesh_step, points_step):
         return prebuilt
-    try:
-        prebuilt.discard()
-    except ReferenceError:
-        pass
+    prebuilt.discard()
     return None
 
 
@@ -485,10 +480,7 @@ class ReconstructJob:
 
     def _discard_prebuilt(self) -> None:
         if self.prebuilt is not None:
-            try:
-                self.prebuilt.discard()
-            except ReferenceError:
-                pass
+            self.prebuilt.discard()   # tolerant of datablocks already gone (undo)
             self.prebuilt = None
 
     # -- blocking ----------------------------------------------------------------------------------

@@ -28,6 +28,18 @@ class _RigCameraOperator(Operator):
     def poll(cls, context) -> bool:
         return active_rig_camera(context) is not None
 
+    def _switch(self, context, exact: bool) -> set:
+        from .. import rig
+        obj = active_rig_camera(context)
+        try:
+            rig.set_exact_rig(obj, exact)
+        except AddonError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        what = "exact rig (Cycles only)" if exact else f"parametric {obj.data.get('unik3d_fit_kind', '')} camera"
+        self.report({'INFO'}, f"{obj.name}: {what}")
+        return {'FINISHED'}
+
 
 class UNIK3D_OT_camera_use_exact(_RigCameraOperator):
     """Render this UniK3D camera with the exact rig: a Cycles OSL camera that reproduces every
@@ -36,15 +48,7 @@ class UNIK3D_OT_camera_use_exact(_RigCameraOperator):
     bl_label = "Use Exact Rig"
 
     def execute(self, context):
-        from .. import rig
-        obj = active_rig_camera(context)
-        try:
-            rig.set_exact_rig(obj, True)
-        except AddonError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
-        self.report({'INFO'}, f"{obj.name}: exact rig (Cycles only)")
-        return {'FINISHED'}
+        return self._switch(context, True)
 
 
 class UNIK3D_OT_camera_use_parametric(_RigCameraOperator):
@@ -53,15 +57,7 @@ class UNIK3D_OT_camera_use_parametric(_RigCameraOperator):
     bl_label = "Use Parametric Camera"
 
     def execute(self, context):
-        from .. import rig
-        obj = active_rig_camera(context)
-        try:
-            rig.set_exact_rig(obj, False)
-        except AddonError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
-        self.report({'INFO'}, f"{obj.name}: parametric {obj.data.get('unik3d_fit_kind', '')} camera")
-        return {'FINISHED'}
+        return self._switch(context, False)
 
 
 class UNIK3D_OT_export_camera_json(_RigCameraOperator):
