@@ -112,10 +112,13 @@ def test_fit_recovers_every_blender_model(bpy_fresh, kind):
 def test_auto_prefers_simpler_model_for_pinhole():
     props = {"type": "PERSP", "sensor_fit": "HORIZONTAL", "sensor_width": 36.0,
              "sensor_height": 24.0, "lens": 35.0, "shift_x": 0.05, "shift_y": -0.02}
-    fit = fit_camera(rays_from_props(props, 60, 40))
+    rays = rays_from_props(props, 60, 40)
+    fit = fit_camera(rays)
     assert fit.kind == "PERSP"
+    # Exact at the first kind tried, so AUTO tries no other (none could be chosen over it).
+    assert list(fit.candidates) == ["PERSP"]
     # The polynomial fisheye can mimic a narrow pinhole closely, but only approximately.
-    assert fit.candidates["FISHEYE_LENS_POLYNOMIAL"] >= fit.candidates["PERSP"]
+    assert fit_camera(rays, "FISHEYE_LENS_POLYNOMIAL").residual_deg >= fit.residual_deg
     assert fit.params["lens"] == pytest.approx(35.0, rel=1e-5)
     assert fit.params["shift_x"] == pytest.approx(0.05, abs=1e-6)
     assert fit.params["shift_y"] == pytest.approx(-0.02, abs=1e-6)

@@ -22,8 +22,8 @@ from .errors import AddonError
 KINDS = ("PERSP", "FISHEYE_EQUIDISTANT", "FISHEYE_EQUISOLID", "EQUIRECTANGULAR",
          "CENTRAL_CYLINDRICAL", "FISHEYE_LENS_POLYNOMIAL")
 SENSOR_MM = 36.0          # sensor size on the fitted side of every fitted camera
-FIT_SAMPLES = 4096        # rays used for the least squares (a regular sub-grid)
-EVAL_PIXELS = 300_000     # the final error is measured on a regular grid of this many pixels
+FIT_SAMPLES = 2048        # rays used for the least squares (a regular sub-grid)
+EVAL_PIXELS = 100_000     # the final error is measured on a regular grid of this many pixels
 _TOL_ABS_DEG = 0.01       # AUTO: a simpler model wins when within this of the best …
 _TOL_REL = 0.05           # … or within 5 % of it
 
@@ -44,7 +44,7 @@ class CameraFit:
     p95_deg: float = float("nan")
     median_deg: float = float("nan")
     coverage: float = float("nan")  # fraction of valid target pixels the camera gives a ray
-    candidates: dict[str, float] = field(default_factory=dict)
+    candidates: dict[str, float] = field(default_factory=dict)   # AUTO score of each kind tried
     seconds: float = 0.0
 
     @property
@@ -455,7 +455,7 @@ def _lm(residual: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, scale: np.
                 improved = True
                 break
             lam *= 4.0
-        if not improved or rel < 1e-10 or cost < 1e-24:
+        if not improved or rel < 1e-7 or cost < 1e-24:
             break
     return p
 
@@ -587,6 +587,15 @@ def fit_pinhole(rays: Any) -> dict[str, Any]:
             "residual_deg": float(err.mean()) if err.size else math.nan}
 
 
+def _settled(scores: dict[str, float], last: str) -> bool:
+    """AUTO may stop after `last` (its score within _TOL_ABS_DEG): it is then chosen whatever the
+    kinds not tried yet score, since a better best only tightens the tolerance, unless an
+    earlier kind is within the tolerance of the best so far (it could still win)."""
+    best = min(scores.values())
+    limit = best + _TOL_ABS_DEG + _TOL_REL * best
+    return all(v > limit for k, v in scores.items() if k != last)
+
+
 def fit_camera(rays: Any, kind: str = "AUTO") -> CameraFit:
     """Fit the Blender camera that best reproduces an (H, W, 3) OpenCV ray field (NaN = no ray).
 
@@ -625,6 +634,8 @@ def fit_camera(rays: Any, kind: str = "AUTO") -> CameraFit:
         fitted[k] = props
         err, coverage = _errors(props, s)
         scores[k] = _score(err, coverage)
+        if scores[k] <= _TOL_ABS_DEG and _settled(scores, k):
+            break
     if not fitted:
         raise AddonError(f"fit_camera: no {kind} camera fits this ray field")
 

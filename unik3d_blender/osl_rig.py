@@ -60,21 +60,29 @@ def setup_camera(camera_data: Any, rays: Any, fit: Any = None, *, exact: str = "
 
 
 def _check_rays(rays: Any) -> np.ndarray:
-    arr = np.asarray(rays, dtype=np.float64)
+    arr = np.asarray(rays)
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise AddonError(f"exact camera rig: rays must be an (H, W, 3) array, got shape {arr.shape}")
+    if arr.dtype not in (np.float32, np.float64):
+        arr = arr.astype(np.float32)
     return arr
 
 
 def ray_map_pixels(rays: Any) -> np.ndarray:
     """(H, W, 4) float32 RGBA with unit rays and A = validity, rows bottom-first (Blender order)."""
-    arr = _check_rays(rays)
-    norm = np.linalg.norm(arr, axis=-1)
-    valid = np.isfinite(norm) & (norm > 1e-12)
-    out = np.zeros(arr.shape[:2] + (4,), dtype=np.float32)
-    out[valid, :3] = arr[valid] / norm[valid, None]
-    out[valid, 3] = 1.0
-    return out[::-1]
+    arr = _check_rays(rays)[::-1]
+    # float32 throughout (a 1 MP map is written after every prediction); float64 only when
+    # squaring the values could overflow float32 (rays given as far-away points).
+    with np.errstate(all="ignore"):
+        big = np.nanmax(np.abs(arr), initial=0.0) > 1e15
+        work = arr.astype(np.float64 if big else np.float32, copy=False)
+        norm = np.sqrt(np.einsum("...i,...i->...", work, work))
+        valid = np.isfinite(norm) & (norm > 1e-12)
+        out = np.empty(arr.shape[:2] + (4,), dtype=np.float32)
+        np.divide(work, norm[..., None], out=out[..., :3], casting="unsafe")
+    np.copyto(out[..., :3], 0.0, where=~valid[..., None])
+    out[..., 3] = valid
+    return out
 
 
 def _default_directory() -> str:
