@@ -43,6 +43,23 @@ def load_image(src) -> np.ndarray:
     raise UniK3DError(f"image: expected a path, a PIL image or a numpy array, got {type(src).__name__}")
 
 
+def shown_as_stored(path: str | os.PathLike) -> bool:
+    """True when `load_image(path)` gives exactly the pixels any standard decoder reads from the
+    file: an 8-bit RGB JPEG or PNG without EXIF rotation. The add-on then packs the file itself
+    instead of re-encoding the decoded pixels (faster, and the .blend keeps the original bytes).
+    Header only; False for anything unreadable."""
+    try:
+        from PIL import Image
+        with Image.open(Path(path).expanduser()) as im:
+            if im.format not in ("JPEG", "PNG") or im.mode != "RGB":
+                return False
+            if "transparency" in im.info:
+                return False
+            return im.getexif().get(0x0112, 1) == 1   # 0x0112 = Orientation
+    except Exception:  # noqa: BLE001  (only a shortcut: the decoded pixels are used instead)
+        return False
+
+
 def from_array(arr: np.ndarray, name: str = "image array") -> np.ndarray:
     """Normalise an (H,W), (H,W,1), (H,W,3) or (H,W,4) array of any supported dtype."""
     if arr.ndim == 2:

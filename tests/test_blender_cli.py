@@ -197,14 +197,25 @@ def _odd_images(folder: Path) -> dict[str, Path]:
     exif = Image.Exif()
     exif[0x0112] = 6                                                        # rotate 90° CW on display
     save("rotated.jpg", Image.fromarray(rgb), exif=exif.tobytes())
+    save("plain.jpg", Image.fromarray(rgb), quality=95)
+    save("plain.png", Image.fromarray(rgb))
     return paths
+
+
+def _shown_pixels(img) -> np.ndarray:
+    """An image datablock's pixels as H×W×3 0..255, top row first."""
+    w, h = img.size
+    px = np.empty(w * h * img.channels, np.float32)
+    img.pixels.foreach_get(px)
+    return px.reshape(h, w, img.channels)[::-1, :, :3] * 255.0
 
 
 def test_odd_but_valid_images_build(tmp_path, weights, bpy_fresh):
     from unik3d_blender import reconstruct, worker_client
     expected = {"gray.png": (40, 30), "rgba.png": (40, 30), "palette.png": (40, 30),
                 "sixteen.png": (40, 30), "cmyk.jpg": (40, 30), "tiny.png": (3, 2), "wide.png": (200, 8),
-                "rotated.jpg": (30, 40)}
+                "rotated.jpg": (30, 40), "plain.jpg": (40, 30), "plain.png": (40, 30)}
+    from model.images import load_image
     try:
         for name, path in _odd_images(tmp_path).items():
             made = reconstruct.reconstruct_image(str(path), weights=str(weights), resolution_level=0,
@@ -213,6 +224,15 @@ def test_odd_but_valid_images_build(tmp_path, weights, bpy_fresh):
             assert (w, h) == expected[name], name
             assert len(made["points"].data.points) == w * h, name
             assert made["image"].size[:] == (w, h)
+            # The photo shown (materials, camera background) is what the model saw ...
+            seen = load_image(path).astype(np.float32)
+            tol = 3.0 if name == "plain.jpg" else 0.51   # two JPEG decoders may differ slightly
+            assert np.abs(_shown_pixels(made["image"]) - seen).max() <= tol, name
+            # ... and a plain 8-bit RGB JPEG/PNG is packed as it is (the original bytes), any
+            # other file (rotated, alpha, 16-bit, CMYK, ...) from the decoded pixels.
+            packed = bytes(made["image"].packed_file.data)
+            as_stored = name in ("plain.jpg", "plain.png", "tiny.png", "wide.png")
+            assert (packed == path.read_bytes()) == as_stored, name
     finally:
         worker_client.shutdown_all()
 

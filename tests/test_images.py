@@ -176,3 +176,29 @@ def test_decompression_bomb_and_zero_size(tmp_path):
     msg = refused(bomb, "image too large")
     assert f"{MAX_PIXELS:,}" in msg
     refused(Image.new("RGB", (0, 4)), "zero-size")
+
+
+def test_shown_as_stored_only_for_plain_rgb_jpeg_and_png(tmp_path):
+    """The worker tells the add-on when Blender's own loader shows the decoded pixels, so that the
+    file itself is packed: only 8-bit RGB JPEG/PNG without EXIF rotation or transparency."""
+    from model.images import shown_as_stored
+    rgb = np.random.default_rng(3).integers(0, 255, (12, 16, 3), dtype=np.uint8)
+    im = Image.fromarray(rgb)
+    im.save(tmp_path / "a.jpg")
+    im.save(tmp_path / "a.png")
+    im.save(tmp_path / "a.bmp")
+    im.convert("L").save(tmp_path / "gray.png")
+    im.convert("RGBA").save(tmp_path / "rgba.png")
+    im.save(tmp_path / "keyed.png", transparency=(0, 0, 0))
+    exif = im.getexif()
+    exif[0x0112] = 6
+    im.save(tmp_path / "rotated.jpg", exif=exif.tobytes())
+    exif[0x0112] = 1
+    im.save(tmp_path / "upright.jpg", exif=exif.tobytes())
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 not really")
+    verdict = {name: shown_as_stored(tmp_path / name) for name in
+               ("a.jpg", "a.png", "upright.jpg", "a.bmp", "gray.png", "rgba.png", "keyed.png",
+                "rotated.jpg", "broken.jpg", "missing.png")}
+    assert verdict == {"a.jpg": True, "a.png": True, "upright.jpg": True, "a.bmp": False,
+                       "gray.png": False, "rgba.png": False, "keyed.png": False,
+                       "rotated.jpg": False, "broken.jpg": False, "missing.png": False}

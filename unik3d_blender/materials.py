@@ -46,6 +46,18 @@ def new_image(name: str, rgb: np.ndarray, pack: bool = True) -> bpy.types.Image:
     return img
 
 
+def file_image(name: str, path: str, size: tuple[int, int]) -> bpy.types.Image | None:
+    """The photo file itself, packed with its original bytes (no re-encoding, and a JPEG stays a
+    JPEG in the .blend), when Blender reads it at `size` (width, height); else None."""
+    img = bpy.data.images.load(path, check_existing=False)
+    img.name = name
+    if tuple(img.size) != tuple(size):
+        bpy.data.images.remove(img)
+        return None
+    img.pack()
+    return img
+
+
 def _photo_shader(mat: bpy.types.Material, color_socket_factory) -> None:
     compat.enable_nodes(mat)
     nodes, links = mat.node_tree.nodes, mat.node_tree.links

@@ -60,9 +60,12 @@ class Prebuilt:
 
 
 def prebuild(pixels: np.ndarray, name: str, outputs: Iterable[str], *, mesh_step: int | None = None,
-             points_step: int | None = None, pack_image: bool = True) -> Prebuilt:
+             points_step: int | None = None, pack_image: bool = True,
+             image_file: str | None = None) -> Prebuilt:
     """The prediction-independent part of a reconstruction of `pixels` (H×W×3 sRGB uint8, the
-    image exactly as the worker decoded it), named as `build_from_prediction` would name it."""
+    image exactly as the worker decoded it), named as `build_from_prediction` would name it.
+    `image_file`: the source file, when Blender's own loader shows exactly these pixels (the
+    worker says so); it is then packed as it is instead of the pixels."""
     if not (isinstance(pixels, np.ndarray) and pixels.ndim == 3 and pixels.shape[2] == 3
             and pixels.dtype == np.uint8):
         raise ValueError(f"expected H×W×3 uint8 pixels, got {getattr(pixels, 'shape', None)}")
@@ -71,7 +74,10 @@ def prebuild(pixels: np.ndarray, name: str, outputs: Iterable[str], *, mesh_step
     pre = Prebuilt(h, w, int(mesh_step or mesh.auto_step(h, w)), int(points_step or points.auto_step(h, w)))
     try:
         if pack_image:
-            pre.image = materials.new_image(name, pixels)
+            if image_file:
+                pre.image = materials.file_image(name, image_file, (w, h))
+            if pre.image is None:
+                pre.image = materials.new_image(name, pixels)
             pre.part_ids["image"].append(pre.image)
         if "mesh" in outputs and h > 1 and w > 1:
             pre.mesh = mesh.topology_mesh(f"{name} Mesh", h, w, pre.mesh_step)

@@ -456,9 +456,9 @@ class ReconstructJob:
         if msg.get("event") == "progress":
             self._set_progress(str(msg.get("stage", "")), float(msg.get("fraction", 0.0)))
         elif msg.get("event") == "image" and self.request is not None:
-            self._prebuild(msg.get("path"))
+            self._prebuild(msg.get("path"), msg.get("as_stored") is True)
 
-    def _prebuild(self, path: Any) -> None:
+    def _prebuild(self, path: Any, as_stored: bool = False) -> None:
         """The worker has decoded the image and starts its network: build what does not need the
         prediction now (see prebuild.py). Any problem here only costs the overlap: the build
         after the prediction then makes everything itself."""
@@ -471,8 +471,13 @@ class ReconstructJob:
             h, w = pixels.shape[:2]
             # The user's own datablock is shown when it has the decoded size (see _reusable_image).
             reuse = self.datablock is not None and tuple(self.datablock.size) == (w, h)
+            # A plain photo file (the worker's `as_stored`) is packed as it is; a datablock's
+            # pixels, or a file Blender would show differently (EXIF rotation, 16-bit, alpha,
+            # ...), are packed from the decoded pixels.
+            image_file = self.image_path if as_stored and self.datablock is None else None
             self.prebuilt = prebuild(pixels, self.name, self.outputs, mesh_step=self.mesh_step,
-                                     points_step=self.points_step, pack_image=not reuse)
+                                     points_step=self.points_step, pack_image=not reuse,
+                                     image_file=image_file)
         except Exception as exc:   # noqa: BLE001  (any failure just means no head start)
             self.prebuild_error = f"{type(exc).__name__}: {exc}"
             self.prebuilt = None
