@@ -10,7 +10,7 @@
    W, else fixture weights made from ../shared/unik3d (skipped with a note when neither is
    available).
 
-Run: python bench/bench_build.py [--weights W] [--skip-pipeline]
+Run: python bench/bench_build.py [--weights W | --arch vits|vitb|vitl] [--skip-pipeline] [--runs N]
 """
 from __future__ import annotations
 
@@ -94,18 +94,18 @@ def bench_build(repeats: int = 3) -> None:
     print(f"fit_camera on the 1 MP ray field: {time.perf_counter() - t0:.3f} s")
 
 
-def bench_pipeline(weights: str | None, level: int, runs: int = 2) -> None:
+def bench_pipeline(weights: str | None, level: int, runs: int = 2, arch: str = "vits") -> None:
     from PIL import Image
 
     from unik3d_blender import worker_client
     tmp = Path(tempfile.mkdtemp(prefix="unik3d_bench_"))
     if weights is None:
-        made = fixture_weights(ROOT / "out" / "weights" / "fixture_vits.safetensors")
+        made = fixture_weights(ROOT / "out" / "weights" / f"fixture_{arch}.safetensors", arch)
         if made is None:
             print("pipeline: skipped (no --weights and no ../shared/unik3d fixture generator)")
             return
         weights = str(made)
-        print(f"pipeline: fixture weights {weights} (untrained; same compute as real vits weights)")
+        print(f"pipeline: fixture weights {weights} (untrained; same compute as real {arch} weights)")
     photo = tmp / "photo_1mp.png"
     Image.open(ROOT / "samples" / "room.jpg").convert("RGB").resize((1155, 866), Image.BICUBIC).save(photo)
     warm = tmp / "warm.png"
@@ -174,8 +174,10 @@ if __name__ == "__main__":
     ap.add_argument("--skip-pipeline", action="store_true")
     ap.add_argument("--skip-build", action="store_true")
     ap.add_argument("--runs", type=int, default=2, help="timed 1 MP pipeline runs")
+    ap.add_argument("--arch", default="vits", choices=("vits", "vitb", "vitl"),
+                    help="fixture weights' architecture when no --weights (the model time grows with it)")
     a = ap.parse_args()
     if not a.skip_build:
         bench_build()
     if not a.skip_pipeline:
-        bench_pipeline(a.weights, a.resolution_level, a.runs)
+        bench_pipeline(a.weights, a.resolution_level, a.runs, a.arch)

@@ -14,15 +14,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("UNIK3D_SHARED", ROOT.parent / "shared" / "unik3d"))
 
 
-def fixture_weights(path: Path) -> Path | None:
-    """Write the fixture checkpoint to `path` (kept when it is already there); None when the
-    generator is not available."""
+def fixture_weights(path: Path, arch: str = "vits") -> Path | None:
+    """Write the fixture checkpoint of `arch` (vits, vitb or vitl) to `path` (kept when it is
+    already there); None when the generator is not available."""
     path = Path(path)
     if path.exists():
         return path
     if not (SHARED / "fixture_weights.py").is_file():
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, str(SHARED / "fixture_weights.py"), str(SHARED / "keys_vits.json"),
+    subprocess.run([sys.executable, str(SHARED / "fixture_weights.py"), str(SHARED / f"keys_{arch}.json"),
                     str(path)], check=True)
     return path
