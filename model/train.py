@@ -471,7 +471,12 @@ def _train(cfg: TrainConfig, samples: SampleSet | None, state: dict | None, out:
     batcher = Batcher(samples, sizes, cfg.batch, aug, seed=cfg.seed, mix=cfg.mix_aspects)
     step = 0
     if state is not None:
+        # The saved optimizer state brings back the old run's rates; the learning rates of
+        # this run's settings (the command line may have changed them) win.
+        rates = [g["base_lr"] for g in opt.param_groups]
         opt.load_state_dict(state["optimizer"])
+        for g, lr in zip(opt.param_groups, rates):
+            g["base_lr"] = lr
         if ema is not None and state.get("ema") is not None:
             ema.load_state_dict(state["ema"])
         batcher.set_state(state["data_rng"])

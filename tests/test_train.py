@@ -253,6 +253,24 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys, args, needle):
     assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0]
 
 
+def test_resume_takes_new_learning_rates_from_the_command_line(tmp_path, capsys):
+    data = tmp_path / "data"
+    write_synth(data, [room(42, 56, 60, 0), room(42, 56, 90, 1)])
+    out = tmp_path / "run"
+    args = ["--data", str(data), "--out", str(out), "--arch", TINY, "--size", SIZE, "--batch", "2",
+            "--threads", "1", "--log-every", "1", "--no-photometric", "--warmup", "0",
+            "--final-lr", "1e-3"]
+    assert main(args + ["--steps", "4", "--stop-at", "2", "--lr", "1e-3", "--encoder-lr", "1e-3"]) == 0
+    capsys.readouterr()
+    # A constant schedule (final = base) at 5e-4, so the logged rate is exactly the new one.
+    assert main(["--out", str(out), "--resume", "--lr", "5e-4", "--encoder-lr", "5e-4",
+                 "--final-lr", "5e-4"]) == 0
+    text = capsys.readouterr().out
+    assert "resuming from step 2" in text
+    rates = [float(line.split("lr ")[1].split()[0]) for line in text.splitlines() if line.startswith("step ")]
+    assert rates and all(r == pytest.approx(5e-4) for r in rates), text
+
+
 def test_resume_without_state_is_one_line(tmp_path, capsys):
     assert main(["--out", str(tmp_path / "none"), "--resume"]) == 2
     assert "nothing to resume" in capsys.readouterr().err
