@@ -49,7 +49,10 @@ def new_image(name: str, rgb: np.ndarray, pack: bool = True) -> bpy.types.Image:
 def file_image(name: str, path: str, size: tuple[int, int]) -> bpy.types.Image | None:
     """The photo file itself, packed with its original bytes (no re-encoding, and a JPEG stays a
     JPEG in the .blend), when Blender reads it at `size` (width, height); else None."""
-    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        img = bpy.data.images.load(path, check_existing=False)
+    except RuntimeError:   # gone or unreadable since the worker decoded it
+        return None
     img.name = name
     if tuple(img.size) != tuple(size):
         bpy.data.images.remove(img)
