@@ -19,16 +19,29 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
 [ -f "$DATA/val/meta.json" ] || \
   $PY -m unik3d_blender.synth --out "$DATA/val" --count 120 --seed 99 --size 160x120 --threads 1
 
-# 2. Training from scratch: a ViT-Tiny-width encoder (C=192, 8 blocks, 3 heads) and a D=96
-#    decoder at 112x84, batch 4, AdamW lr 3e-4 (warm-up 300, cosine), EMA 0.999, fp16 export.
-#    Pinhole and fisheye samples only: with the panoramas in the batches, this small
-#    from-scratch camera head settles on one FoV for every image (model card, "What we
-#    found"). Full gradient into the class tokens (--token-grad 1.0) and the auxiliary FoV term
-#    (--fov-weight 1.0), both our additions to the paper's recipe for this case.
-$PY -m model.train --data "$DATA/train_a" --groups pinhole,fisheye --out "$RUN" --arch c192-l8-h3-d96 \
+# 2. Training, in two phases (model card, "Training"). Our additions to the paper's recipe for
+#    this small from-scratch case: the full gradient into the class tokens (--token-grad 1.0)
+#    and the auxiliary FoV term (--fov-weight).
+#  a) From scratch on the pinhole and fisheye samples only: a ViT-Tiny-width encoder (C=192,
+#     8 blocks, 3 heads) and a D=96 decoder at 112x84, batch 4, AdamW lr 3e-4 (warm-up 300,
+#     cosine), EMA 0.999. With the panoramas in the batches from the start, this camera head
+#     settles on one FoV for every image (model card, "What we found").
+$PY -m model.train --data "$DATA/train_a" --groups pinhole,fisheye --out "$RUN/stage1" --arch c192-l8-h3-d96 \
   --size 112x84 --batch 4 --steps 12500 --lr 3e-4 --encoder-lr 3e-4 --warmup 300 --ema 0.999 \
   --threads 2 --log-every 100 --save-every 1000 --save-fp16 --demo --seed 0 --token-grad 1.0 \
   --fov-weight 1.0
+#  b) Then all three groups, panoramas in their own 2:1 batches (140x70): once pinholes and
+#     fisheyes are told apart, the panoramas separate too. Three runs, each from the last.
+ALL=(--data "$DATA/train_a" --size 112x84,140x70 --batch 4 --threads 2 --token-grad 1.0)
+$PY -m model.train "${ALL[@]}" --init "$RUN/stage1" --out "$RUN/stage2" --steps 1500 --lr 1e-4 \
+  --encoder-lr 1e-4 --warmup 100 --ema 0.995 --log-every 100 --save-every 500 --seed 1 --fov-weight 1.0
+$PY -m model.train "${ALL[@]}" --init "$RUN/stage2" --out "$RUN/stage3" --steps 6000 --lr 2e-4 \
+  --encoder-lr 2e-4 --warmup 200 --ema 0.998 --log-every 200 --save-every 1000 --seed 2 \
+  --fov-weight 1.5 --gt-tau 1500
+$PY -m model.train "${ALL[@]}" --init "$RUN/stage3" --out "$RUN/final" --steps 12000 --lr 2e-4 \
+  --encoder-lr 2e-4 --warmup 200 --ema 0.999 --log-every 200 --save-every 2000 --seed 3 \
+  --fov-weight 1.5 --gt-tau 1500 --save-fp16 --demo
+RUN="$RUN/final"
 
 # 3. Held-out evaluation next to the constant baseline (mean camera, mean distance of train_a).
 $PY -m model.evaluate --weights "$RUN" --baseline "$DATA/train_a" --data "$DATA/val" \

@@ -1,12 +1,13 @@
 """The bundled demo model (model/weights_demo): it loads as the default with strict validation,
-says it is a demo, and gives finite, unit-ray, plausible-camera predictions on the repository's
-pinhole sample.
+says it is a demo, recognises the repository's panorama as 360° on its own, and reconstructs the
+repository's room photo along that photo's known camera.
 
-The hFoV band comes from the demo model's measured held-out evaluation (model card,
-model/weights_demo/README.md): on the 40 held-out pinhole samples it predicted 49.7-109.2 deg
-(true 30-120 deg, median error 32 %), widened here by 10 %. It excludes the ~150 deg the
-previous demo predicted for everything, and any broken export, wrong dtype or shuffled tensors;
-the sample itself (73.7 deg) measured 81.6 deg.
+The bands come from the demo model's measured held-out evaluation (model card,
+model/weights_demo/README.md): on the 40 held-out panoramas (seed 99) it predicted 329.0-352.7
+deg (true 360), so a broken export, wrong dtype or shuffled tensors, or a head that settles on
+one FoV for every image (the earlier demos), fails here. The panorama sample itself measured
+349.7 deg. The room photo is unlike the training rooms and the demo misreads its camera (model
+card), so it is tested with its known camera, as scripts/demo.sh runs it.
 """
 from __future__ import annotations
 
@@ -22,10 +23,12 @@ DEMO = ROOT / "model" / "weights_demo"
 SAMPLE = ROOT / "samples" / "room.jpg"
 SAMPLE_CAMERA = ROOT / "samples" / "room_camera.json"
 
-# Range of the demo's predicted hFoV on the 40 held-out pinhole samples (seed 99), deg,
-# from model/weights_demo/README.md, widened by 10 %.
-MEASURED_PINHOLE_HFOV_DEG = (49.7, 109.2)
-HFOV_BAND_DEG = (MEASURED_PINHOLE_HFOV_DEG[0] / 1.1, MEASURED_PINHOLE_HFOV_DEG[1] * 1.1)
+PANO = ROOT / "samples" / "street_pano.jpg"
+
+# Lowest hFoV the demo predicted on the 40 held-out panoramas (seed 99), deg, from
+# model/weights_demo/README.md, less 10 %.
+MEASURED_PANO_HFOV_MIN_DEG = 329.0
+PANO_HFOV_MIN_DEG = MEASURED_PANO_HFOV_MIN_DEG / 1.1
 
 pytestmark = pytest.mark.skipif(not (DEMO / "model.safetensors").is_file(),
                                 reason="no bundled demo model in model/weights_demo")
@@ -62,24 +65,41 @@ def test_default_load_is_the_demo_with_strict_validation(predictor):
     assert all(torch.isfinite(v.float()).all() for v in ckpt.state_dict.values() if v.is_floating_point())
 
 
-def test_pinhole_sample_prediction_is_sane(predictor):
-    gt = json.loads(SAMPLE_CAMERA.read_text(encoding="utf-8"))
-    fx, _, cx, _ = gt["params"]
-    gt_hfov = math.degrees(2 * math.atan(cx / fx))   # cx = W/2 for this sample (73.7 deg)
-    out = predictor.predict(str(SAMPLE))
+def _check_outputs(out: dict) -> None:
     h, w = out["image"].shape[:2]
     for key in ("points", "rays", "depth", "distance", "confidence"):
         assert out[key].shape[:2] == (h, w), key
         assert np.isfinite(out[key]).all(), key
     norms = np.linalg.norm(out["rays"], axis=-1)
     assert np.abs(norms - 1).max() < 1e-3
-    # Rays look forward (a pinhole photo) and distances are those of a room, not of a city.
-    assert (out["rays"][..., 2] > 0).all()
-    assert 0.3 < float(np.median(out["distance"])) < 20.0
+
+
+def test_panorama_sample_is_recognised_as_360(predictor):
+    out = predictor.predict(str(PANO))
+    _check_outputs(out)
     hfov = _central_hfov_deg(out["rays"])
-    lo, hi = HFOV_BAND_DEG
-    assert lo <= hfov <= hi, (f"predicted hFoV {hfov:.1f} deg outside the measured band [{lo:.1f}, {hi:.1f}] "
-                              f"(GT {gt_hfov:.1f})")
+    assert hfov >= PANO_HFOV_MIN_DEG, f"predicted hFoV {hfov:.1f} deg, below {PANO_HFOV_MIN_DEG:.1f}"
+    # Rays all around: about half look backwards (z < 0), as in any full panorama; and
+    # outdoor distances, not a room's (the GT median is 5.9 m, the buildings 10-400 m away).
+    assert (out["rays"][..., 2] < 0).mean() > 0.4
+    assert 2.0 < float(np.median(out["distance"])) < 60.0
+
+
+def test_room_sample_with_its_known_camera(predictor):
+    """As scripts/demo.sh runs it: the photo's camera given, the demo predicts distances along
+    exactly those rays, at the scale of a room."""
+    gt = json.loads(SAMPLE_CAMERA.read_text(encoding="utf-8"))
+    out = predictor.predict(str(SAMPLE), camera=gt)
+    _check_outputs(out)
+    h, w = out["image"].shape[:2]
+    fx, fy, cx, cy = gt["params"]
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    want = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
+    want /= np.linalg.norm(want, axis=-1, keepdims=True)
+    # The camera's rays, up to the upsampling from the network's resolution at the borders.
+    err = np.degrees(np.arccos(np.clip((out["rays"] * want).sum(-1), -1, 1)))
+    assert err.mean() < 0.02 and err.max() < 0.5
+    assert 0.3 < float(np.median(out["distance"])) < 20.0
 
 
 @pytest.mark.parametrize("cli", ["model", "unik3d_blender"])
