@@ -357,12 +357,8 @@ def _device(name: str) -> torch.device:
     return dev
 
 
-def _fov_max(cfg: TrainConfig) -> float | None:
-    return None if cfg.fov_max_deg is None else math.radians(cfg.fov_max_deg)
-
-
-def _camera_max(cfg: TrainConfig) -> float | None:
-    return None if cfg.camera_max_deg is None else math.radians(cfg.camera_max_deg)
+def _radians(deg: float | None) -> float | None:
+    return None if deg is None else math.radians(deg)
 
 
 def _accumulate(net: UniK3D, batches: Batcher | Prefetcher, device: torch.device, amp, p_gt: float,
@@ -378,8 +374,8 @@ def _accumulate(net: UniK3D, batches: Batcher | Prefetcher, device: torch.device
             pred = forward_train(net, batch["image"], batch["rays"], use_gt, cfg.detach_rays, cfg.token_grad)
         pred = {k: v.float() for k, v in pred.items()}
         terms = losses.total_loss(pred, batch["rays"], batch["distance"], batch["mask"],
-                                  cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg),
-                                  camera_max=_camera_max(cfg))
+                                  cfg.loss_weights, cfg.quantile, fov_max=_radians(cfg.fov_max_deg),
+                                  camera_max=_radians(cfg.camera_max_deg))
         for k, v in terms.items():
             total[k] = total.get(k, 0.0) + v.detach() / cfg.accum
         if not bool(torch.isfinite(terms["loss"])):
@@ -413,8 +409,8 @@ def validate(net: UniK3D, ema: EMA | None, examples: list[dict], device: torch.d
         batch = {k: v.to(device) for k, v in ex.items()}
         pred = forward_train(scored, batch["image"])
         terms = losses.total_loss({k: v.float() for k, v in pred.items()}, batch["rays"], batch["distance"],
-                                  batch["mask"], cfg.loss_weights, cfg.quantile, fov_max=_fov_max(cfg),
-                                  camera_max=_camera_max(cfg))
+                                  batch["mask"], cfg.loss_weights, cfg.quantile, fov_max=_radians(cfg.fov_max_deg),
+                                  camera_max=_radians(cfg.camera_max_deg))
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) / len(examples)
     if scored is net and was_training:

@@ -132,11 +132,9 @@ class Worker:
                     np.save(decoded, img, allow_pickle=False)
                 except OSError:
                     return
-                event = {"id": self.current_id, "event": "image", "path": decoded,
-                         "size": [int(img.shape[1]), int(img.shape[0])]}
-                if not image.lower().endswith(".npy"):
-                    event["as_stored"] = _import("images").shown_as_stored(image)
-                self.send(event)
+                self.send({"id": self.current_id, "event": "image", "path": decoded,
+                           "size": [int(img.shape[1]), int(img.shape[0])],
+                           "as_stored": _import("images").shown_as_stored(image)})
         runner.predict_to_files(self.predictor, image, out, camera=camera, rays=rays,
                                 resolution_level=level, ply=req.get("ply"), progress=self.progress,
                                 on_image=on_image)

@@ -196,9 +196,11 @@ def test_shown_as_stored_only_for_plain_rgb_jpeg_and_png(tmp_path):
     exif[0x0112] = 1
     im.save(tmp_path / "upright.jpg", exif=exif.tobytes())
     (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 not really")
+    np.save(tmp_path / "pixels.npy", rgb)
     verdict = {name: shown_as_stored(tmp_path / name) for name in
                ("a.jpg", "a.png", "upright.jpg", "a.bmp", "gray.png", "rgba.png", "keyed.png",
-                "rotated.jpg", "broken.jpg", "missing.png")}
+                "rotated.jpg", "broken.jpg", "missing.png", "pixels.npy")}
     assert verdict == {"a.jpg": True, "a.png": True, "upright.jpg": True, "a.bmp": False,
                        "gray.png": False, "rgba.png": False, "keyed.png": False,
-                       "rotated.jpg": False, "broken.jpg": False, "missing.png": False}
+                       "rotated.jpg": False, "broken.jpg": False, "missing.png": False,
+                       "pixels.npy": False}

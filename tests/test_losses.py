@@ -189,7 +189,7 @@ def test_fov_term_pulls_the_predicted_fov_toward_the_gt_in_logit_space():
     gt100 = math.degrees(float(losses.rays_hfov(gt)[1]))
     assert float(loss.detach()) == pytest.approx(0.5 * abs(logit(50.0) - logit(gt100)), abs=0.02)
     loss.backward()
-    assert pred.grad[1] < 0 < -pred.grad[1]      # the 50° guess of a 100° view is pushed wider
+    assert pred.grad[1] < 0                      # the 50° guess of a 100° view is pushed wider
     # Left out above the limit: only the first sample counts.
     assert float(losses.fov_loss(pred.detach(), gt, max_target=math.radians(80.0))) == pytest.approx(0.0, abs=0.02)
     # Off by default; on with a "fov" weight, when the intrinsics are there.

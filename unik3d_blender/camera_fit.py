@@ -588,9 +588,11 @@ def fit_pinhole(rays: Any) -> dict[str, Any]:
 
 
 def _settled(scores: dict[str, float], last: str) -> bool:
-    """AUTO may stop after `last` (its score within _TOL_ABS_DEG): it is then chosen whatever the
-    kinds not tried yet score, since a better best only tightens the tolerance, unless an
-    earlier kind is within the tolerance of the best so far (it could still win)."""
+    """AUTO may stop after `last` when its score is within _TOL_ABS_DEG: it is then chosen
+    whatever the kinds not tried yet score, since a better best only tightens the tolerance,
+    unless an earlier kind is within the tolerance of the best so far (it could still win)."""
+    if scores[last] > _TOL_ABS_DEG:
+        return False
     best = min(scores.values())
     limit = best + _TOL_ABS_DEG + _TOL_REL * best
     return all(v > limit for k, v in scores.items() if k != last)
@@ -634,7 +636,7 @@ def fit_camera(rays: Any, kind: str = "AUTO") -> CameraFit:
         fitted[k] = props
         err, coverage = _errors(props, s)
         scores[k] = _score(err, coverage)
-        if scores[k] <= _TOL_ABS_DEG and _settled(scores, k):
+        if _settled(scores, k):
             break
     if not fitted:
         raise AddonError(f"fit_camera: no {kind} camera fits this ray field")
