@@ -97,35 +97,61 @@ def evaluate(predict: Callable[[Mapping[str, Any]], Mapping[str, Any]], samples:
 _DECIMALS = {"delta1_ssi": 1, "F_A": 1, "rho_A": 1, "abs_rel": 3, "rmse": 2}
 
 
-def constant_baseline(train: Iterable[Mapping[str, Any]]) -> Callable[[Mapping[str, Any]], dict]:
-    """The "mean camera, mean distance" baseline: for each metric group and image size, the
-    per-pixel mean of the training rays (renormalised; (0, 0, 1) where no sample has a ray) and one
-    distance, the mean of the training GT distances of that group."""
+BLIND_GRID = (120, 160)   # the group-blind mean camera lives on this grid of normalised coordinates
+
+
+def _resample_rays(rays: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resampling of a ray map (H, W, 3) to `shape` through normalised image
+    coordinates (pixel centres), so ray maps of different sizes and aspects can be averaged."""
+    h, w = rays.shape[:2]
+    rows = np.minimum(((np.arange(shape[0]) + 0.5) * h / shape[0]).astype(int), h - 1)
+    cols = np.minimum(((np.arange(shape[1]) + 0.5) * w / shape[1]).astype(int), w - 1)
+    return rays[rows[:, None], cols[None, :]]
+
+
+def _normalised(total: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(total, axis=-1, keepdims=True)
+    return np.where(norm > 1e-9, total / np.maximum(norm, 1e-12), [0.0, 0.0, 1.0]).astype(np.float32)
+
+
+def constant_baseline(train: Iterable[Mapping[str, Any]], per_group: bool = False
+                      ) -> Callable[[Mapping[str, Any]], dict]:
+    """The "mean camera, mean distance" baseline: one prediction for every image.
+
+    By default it is blind, as a constant is: the per-pixel mean of all training rays in
+    normalised image coordinates (renormalised; (0, 0, 1) where no sample has a ray), resampled
+    to each test image's size, and the mean of all training GT distances. `per_group=True` is a
+    stricter baseline that is told each test image's metric group: the mean rays of that group at
+    that image size and the group's mean distance (its panorama rays are then exact)."""
     ray_sum: dict[tuple, np.ndarray] = {}
     dist_sum: dict[str, list[float]] = {}
     for s in train:
-        key = (s["metric_group"], s["rays"].shape)
         rays = np.nan_to_num(s["rays"].astype(np.float64))
+        if per_group:
+            key: tuple = (s["metric_group"], s["rays"].shape)
+        else:
+            key, rays = ("all",), _resample_rays(rays, BLIND_GRID)
         ray_sum[key] = ray_sum.get(key, 0.0) + rays
         d = s["distance"][s["mask"]]
-        acc = dist_sum.setdefault(s["metric_group"], [0.0, 0.0])
+        acc = dist_sum.setdefault(s["metric_group"] if per_group else "all", [0.0, 0.0])
         acc[0] += float(d.sum())
         acc[1] += d.size
     if not ray_sum:
         raise UniK3DError("baseline: the training folder has no samples")
-    mean_rays = {}
-    for key, total in ray_sum.items():
-        norm = np.linalg.norm(total, axis=-1, keepdims=True)
-        mean_rays[key] = np.where(norm > 1e-9, total / np.maximum(norm, 1e-12), [0.0, 0.0, 1.0]).astype(np.float32)
+    mean_rays = {key: _normalised(total) for key, total in ray_sum.items()}
     mean_dist = {g: acc[0] / acc[1] for g, acc in dist_sum.items() if acc[1]}
 
     def predict(sample: Mapping[str, Any]) -> dict:
-        key = (sample["metric_group"], sample["rays"].shape)
-        if key not in mean_rays or key[0] not in mean_dist:
-            h, w = key[1][:2]
-            raise UniK3DError(f"baseline: no training samples of group {key[0]} at {w}x{h}")
-        rays = mean_rays[key]
-        dist = np.full(rays.shape[:2], mean_dist[key[0]], np.float32)
+        shape = sample["rays"].shape
+        if per_group:
+            key = (sample["metric_group"], shape)
+            if key not in mean_rays or key[0] not in mean_dist:
+                raise UniK3DError(f"baseline: no training samples of group {key[0]} at {shape[1]}x{shape[0]}")
+            rays, dist_value = mean_rays[key], mean_dist[key[0]]
+        else:
+            rays = _normalised(_resample_rays(mean_rays[("all",)], shape[:2]))
+            dist_value = mean_dist["all"]
+        dist = np.full(rays.shape[:2], dist_value, np.float32)
         points = rays * dist[..., None]
         return {"points": points, "rays": rays, "distance": dist, "depth": points[..., 2]}
     return predict
@@ -235,7 +261,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", action="append", default=[],
                         help="checkpoint (repeat to compare several; 'default' = the bundled model)")
     parser.add_argument("--baseline", metavar="TRAIN_DIR",
-                        help="add the constant baseline (mean camera, mean distance) of this training set")
+                        help="add the constant baselines of this training set: 'constant' (mean camera and "
+                             "mean distance, the same for every image) and 'per-group' (the same means per "
+                             "metric group, told each image's group)")
     parser.add_argument("--data", required=True, help="dataset folder (python -m unik3d_blender.synth)")
     parser.add_argument("--csv", help="write per-sample metrics here")
     parser.add_argument("--plot", help="write the angular-error and F1 curves here (PNG)")
@@ -260,11 +288,12 @@ def main(argv: list[str] | None = None) -> int:
         results, all_rows, all_curves = {}, [], {}
         log = None if args.quiet else (lambda m: print(m, file=sys.stderr))
         if args.baseline:
-            rows, curves = evaluate(constant_baseline(SynthDataset(args.baseline, groups)), samples(),
-                                    "constant", args.max_depth, log)
-            results["constant"] = metrics.aggregate(rows)
-            all_rows += rows
-            all_curves["constant"] = curves
+            train = SynthDataset(args.baseline, groups)
+            for name, per_group in (("constant", False), ("per-group", True)):
+                rows, curves = evaluate(constant_baseline(train, per_group), samples(), name, args.max_depth, log)
+                results[name] = metrics.aggregate(rows)
+                all_rows += rows
+                all_curves[name] = curves
         for weights in args.weights:
             import model
             predictor = model.load(None if weights == "default" else weights, device=args.device)

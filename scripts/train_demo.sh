@@ -43,7 +43,8 @@ $PY -m model.train "${ALL[@]}" --init "$RUN/stage3" --out "$RUN/final" --steps 1
   --fov-weight 1.5 --gt-tau 1500 --save-fp16 --demo
 RUN="$RUN/final"
 
-# 3. Held-out evaluation next to the constant baseline (mean camera, mean distance of train_a).
+# 3. Held-out evaluation next to the baselines of train_a: constant (mean camera, mean distance)
+#    and per-group (the same means per metric group, told the group).
 $PY -m model.evaluate --weights "$RUN" --baseline "$DATA/train_a" --data "$DATA/val" \
   --csv "$RUN/eval.csv" --plot "$RUN/eval.png" --quiet | tee "$RUN/eval.txt"
 # Camera checks of issue 7 from the per-sample CSV: median hFoV error per group, panoramas' hFoV.

@@ -56,13 +56,13 @@ def test_oracle_scores_perfectly_and_scale_error_shows_only_in_metric_terms(data
         assert r["F_A"] < 100.0
 
 
-def test_constant_baseline_is_the_training_mean(dataset):
+def test_per_group_baseline_is_the_group_training_mean(dataset):
     from model.dataset import SynthDataset
     from model.evaluate import constant_baseline, evaluate
     samples = list(SynthDataset(dataset))
     # One sample per group: its own rays are the mean camera, so ρ_A is perfect, and the distance
     # is that sample's mean distance, whose A.Rel is computed here by hand.
-    rows, _ = evaluate(constant_baseline(samples), samples, "constant")
+    rows, _ = evaluate(constant_baseline(samples, per_group=True), samples, "per-group")
     for row, s in zip(rows, samples):
         assert row["rho_A"] == pytest.approx(100.0)
         c = s["distance"][s["mask"]].astype(np.float64).mean()
@@ -71,6 +71,32 @@ def test_constant_baseline_is_the_training_mean(dataset):
             keep = s["mask"] & (gt > 0) & (gt <= s["max_depth"])
         pred = (s["rays"][..., 2] * c) if row["group"] == "S.FoV" else np.full(gt.shape, c)
         assert row["abs_rel"] == pytest.approx(np.mean(np.abs(gt[keep] - pred[keep]) / gt[keep]), rel=1e-4)
+
+
+def test_blind_constant_is_one_mean_camera_and_distance_for_every_image(dataset):
+    from model.dataset import SynthDataset
+    from model.evaluate import constant_baseline
+    samples = list(SynthDataset(dataset))
+    pinhole, fisheye, pano = samples
+    # Trained on one image, the blind constant gives back that image's rays at its own size
+    # (the normalised-coordinate grid round trip is exact there) and its mean distance.
+    own = constant_baseline([pinhole])(pinhole)
+    seen = pinhole["mask"] & np.isfinite(pinhole["rays"]).all(-1)
+    assert np.allclose(own["rays"][seen], pinhole["rays"][seen], atol=1e-6)
+    assert np.allclose(own["distance"], pinhole["distance"][pinhole["mask"]].astype(np.float64).mean(), rtol=1e-5)
+    # Trained on all three, it is blind: the pinhole and fisheye test images (same size, other
+    # content and camera) get the same prediction, the distance is the pooled mean of all three,
+    # and the panorama's rays are no longer its own.
+    predict = constant_baseline(samples)
+    a, b = predict(pinhole), predict(fisheye)
+    assert np.array_equal(a["rays"], b["rays"]) and np.array_equal(a["distance"], b["distance"])
+    pooled = np.concatenate([s["distance"][s["mask"]].astype(np.float64) for s in samples]).mean()
+    assert np.allclose(a["distance"], pooled, rtol=1e-5)
+    assert np.allclose(np.linalg.norm(a["rays"], axis=-1), 1.0, atol=1e-5)
+    p = predict(pano)["rays"]
+    assert p.shape == pano["rays"].shape
+    ok = np.isfinite(pano["rays"]).all(-1)
+    assert np.degrees(np.arccos(np.clip((p[ok] * pano["rays"][ok]).sum(-1), -1, 1))).mean() > 10.0
 
 
 def test_cli_with_fixture_weights_prints_table_csv_and_plot(dataset, fixture_checkpoint, tmp_path):
@@ -86,13 +112,13 @@ def test_cli_with_fixture_weights_prints_table_csv_and_plot(dataset, fixture_che
     header = next(line for line in lines if "S.FoV" in line)
     assert "L.FoV" in header and "Pano" in header
     assert any("δ1SSI" in line and "ρ_A" in line and "RMSE" in line for line in lines)
-    for name in (weights.name, "constant"):
+    for name in (weights.name, "constant", "per-group"):
         row = next(line for line in lines if line.startswith(name))
         assert len(row.split("|")) == 4  # name + three group blocks of numbers
     with open(csv_path) as fh:
         rows = list(csv.DictReader(fh))
     assert [(r["model"], r["group"]) for r in rows] == [
-        (m, g) for m in ("constant", weights.name) for g in ("S.FoV", "L.FoV", "Pano")]
+        (m, g) for m in ("constant", "per-group", weights.name) for g in ("S.FoV", "L.FoV", "Pano")]
     assert all(0.0 <= float(r["rho_A"]) <= 100.0 and float(r["rmse"]) >= 0.0 for r in rows)
     from PIL import Image
     with Image.open(plot_path) as im:
