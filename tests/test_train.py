@@ -15,7 +15,7 @@ from model.errors import UniK3DError
 from model.network import UniK3D, expected_shapes
 from model.train import (TrainConfig, forward_train, grad_scale, gt_probability, lr_factor, main,
                          parse_arch, read_state, train)
-from model.train_data import Augment, SampleSet, make_example, read_finetune_sample, scan_folder
+from model.train_data import Augment, SampleSet, make_example, read_finetune_sample, scan_folder, scan_folders
 from model.weights import config_for, load_checkpoint, write_checkpoint
 
 TINY = "c32-l4-h2-d32"
@@ -233,6 +233,12 @@ def test_synth_folders_with_and_without_meta(tmp_path):
     np.testing.assert_array_equal(bare[1]["rays"], rooms[1]["rays"])
     with pytest.raises(UniK3DError, match="meta.json"):
         scan_folder(tmp_path / "b", groups=["pinhole"])
+    # Folders are pooled: a folder given twice is sampled twice as often (how the demo's stage 5
+    # weights its pinholes, docs/FINETUNE.md).
+    pooled = scan_folders([tmp_path / "a", tmp_path / "b", tmp_path / "b"])
+    assert len(pooled) == 7
+    np.testing.assert_array_equal(pooled[5]["rays"], pooled[3]["rays"])
+    assert pooled.aspects[3:] == pytest.approx([56 / 42] * 4)
 
 
 @pytest.mark.parametrize("args,needle", [
