@@ -3,10 +3,10 @@ says it is a demo, recognises the repository's panorama as 360° on its own, and
 repository's room photo along that photo's known camera.
 
 The bands come from the demo model's measured held-out evaluation (model card,
-model/weights_demo/README.md): on the 40 held-out panoramas (seed 99) it predicted 329.0-352.7
+model/weights_demo/README.md): on the 40 held-out panoramas (seed 99) it predicted 329.8-354.9
 deg (true 360), so a broken export, wrong dtype or shuffled tensors, or a head that settles on
 one FoV for every image (the earlier demos), fails here. The panorama sample itself measured
-349.7 deg. The room photo is unlike the training rooms and the demo misreads its camera (model
+353.2 deg. The room photo is unlike the training rooms and the demo misreads its camera (model
 card), so it is tested with its known camera, as scripts/demo.sh runs it.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ PANO = ROOT / "samples" / "street_pano.jpg"
 
 # Lowest hFoV the demo predicted on the 40 held-out panoramas (seed 99), deg, from
 # model/weights_demo/README.md, less 10 %.
-MEASURED_PANO_HFOV_MIN_DEG = 329.0
+MEASURED_PANO_HFOV_MIN_DEG = 329.8
 PANO_HFOV_MIN_DEG = MEASURED_PANO_HFOV_MIN_DEG / 1.1
 
 pytestmark = pytest.mark.skipif(not (DEMO / "model.safetensors").is_file(),
