@@ -149,7 +149,7 @@ def constant_baseline(train: Iterable[Mapping[str, Any]], per_group: bool = Fals
                 raise UniK3DError(f"baseline: no training samples of group {key[0]} at {shape[1]}x{shape[0]}")
             rays, dist_value = mean_rays[key], mean_dist[key[0]]
         else:
-            rays = _normalised(_resample_rays(mean_rays[("all",)], shape[:2]))
+            rays = _resample_rays(mean_rays[("all",)], shape[:2])   # nearest: still unit rays
             dist_value = mean_dist["all"]
         dist = np.full(rays.shape[:2], dist_value, np.float32)
         points = rays * dist[..., None]

@@ -35,15 +35,16 @@ $PY -m model.train --data "$DATA/train_a" --groups pinhole,fisheye --out "$RUN/s
   --fov-weight 1.0
 #  b) Then all three groups, panoramas in their own 2:1 batches (140x70): once pinholes and
 #     fisheyes are told apart, the panoramas separate too. Three runs, each from the last.
-ALL=(--data "$DATA/train_a" --size 112x84,140x70 --batch 4 --threads 2 --token-grad 1.0)
-$PY -m model.train "${ALL[@]}" --init "$RUN/stage1" --out "$RUN/stage2" --steps 1500 --lr 1e-4 \
-  --encoder-lr 1e-4 --warmup 100 --ema 0.995 --log-every 100 --save-every 500 --seed 1 --fov-weight 1.0
-$PY -m model.train "${ALL[@]}" --init "$RUN/stage2" --out "$RUN/stage3" --steps 6000 --lr 2e-4 \
-  --encoder-lr 2e-4 --warmup 200 --ema 0.998 --log-every 200 --save-every 1000 --seed 2 \
-  --fov-weight 1.5 --gt-tau 1500
-$PY -m model.train "${ALL[@]}" --init "$RUN/stage3" --out "$RUN/stage4" --steps 12000 --lr 2e-4 \
-  --encoder-lr 2e-4 --warmup 200 --ema 0.999 --log-every 200 --save-every 2000 --seed 3 \
-  --fov-weight 1.5 --gt-tau 1500 --save-fp16 --demo
+ALL=(--size 112x84,140x70 --batch 4 --threads 2 --token-grad 1.0)
+$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage1" --out "$RUN/stage2" \
+  --steps 1500 --lr 1e-4 --encoder-lr 1e-4 --warmup 100 --ema 0.995 --log-every 100 \
+  --save-every 500 --seed 1 --fov-weight 1.0
+$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage2" --out "$RUN/stage3" \
+  --steps 6000 --lr 2e-4 --encoder-lr 2e-4 --warmup 200 --ema 0.998 --log-every 200 \
+  --save-every 1000 --seed 2 --fov-weight 1.5 --gt-tau 1500
+$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage3" --out "$RUN/stage4" \
+  --steps 12000 --lr 2e-4 --encoder-lr 2e-4 --warmup 200 --ema 0.999 --log-every 200 \
+  --save-every 2000 --seed 3 --fov-weight 1.5 --gt-tau 1500 --save-fp16 --demo
 #  c) The pinhole FoV is the hardest to read, so stage 5 sees the pinholes twice as often (a
 #     second folder listing only the pinholes of train_a) with a stronger FoV term.
 [ -f "$DATA/train_a_pinholes/meta.json" ] || $PY - "$DATA/train_a" "$DATA/train_a_pinholes" <<'PY_EOF'
@@ -62,10 +63,9 @@ for s in meta["samples"]:
 with open(os.path.join(dst, "meta.json"), "w") as fh:
     json.dump(meta, fh)
 PY_EOF
-$PY -m model.train --data "$DATA/train_a" "$DATA/train_a_pinholes" --size 112x84,140x70 --batch 4 \
-  --threads 2 --token-grad 1.0 --init "$RUN/stage4" --out "$RUN/final" --steps 12000 --lr 1.5e-4 \
-  --encoder-lr 1.5e-4 --warmup 200 --ema 0.999 --log-every 200 --save-every 2000 --seed 4 \
-  --fov-weight 2.0 --gt-tau 300 --save-fp16 --demo
+$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" "$DATA/train_a_pinholes" --init "$RUN/stage4" \
+  --out "$RUN/final" --steps 12000 --lr 1.5e-4 --encoder-lr 1.5e-4 --warmup 200 --ema 0.999 \
+  --log-every 200 --save-every 2000 --seed 4 --fov-weight 2.0 --gt-tau 300 --save-fp16 --demo
 RUN="$RUN/final"
 
 # 3. Held-out evaluation next to the baselines of train_a: constant (mean camera, mean distance)
