@@ -234,7 +234,12 @@ def build_model(cfg: TrainConfig) -> tuple[UniK3D, str]:
     if cfg.init:
         from .weights import load_checkpoint
         ckpt = load_checkpoint(cfg.init)
-        net = UniK3D(ckpt.arch)
+        arch = ckpt.arch
+        if cfg.infer_pixels:
+            # Fine-tuning at another resolution: the band must follow, or inference would run the
+            # network at the old size it no longer works best at.
+            arch = replace(arch, pixels_bounds=inference_pixels(cfg))
+        net = UniK3D(arch)
         net.load_state_dict({k: v.float() for k, v in ckpt.state_dict.items()}, strict=True)
         source = ckpt.source
     else:
@@ -630,8 +635,8 @@ def add_arguments(parser: argparse.ArgumentParser, defaults: TrainConfig) -> Non
     a("--no-hflip", dest="hflip", action="store_const", const=0.0, help="no horizontal flips")
     a("--no-photometric", dest="photometric", action="store_const", const=False,
       help="no colour jitter / gamma / grayscale")
-    a("--infer-pixels", help="LOW,HIGH pixel band for inference written to config.json (from-scratch "
-      "runs; default: half the smallest to the largest training area)")
+    a("--infer-pixels", help="LOW,HIGH pixel band for inference written to config.json (default: "
+      "from scratch, half the smallest to the largest training area; with --init, the init's band)")
     a("--stop-at", type=int, help="save and stop at this step (continue later with --resume)")
     a("--time-limit", type=float, help="save and stop after this many seconds (continue with --resume)")
     a("--demo", action="store_const", const=True, help="mark the written config.json as a demo model")

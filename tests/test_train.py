@@ -472,3 +472,19 @@ def test_mixed_batches_crop_every_kind_of_sample_to_one_shape():
         assert len(kinds(pure.next())) == 1      # one aspect bucket, one source per batch
     seen = [kinds(mixed.next()) for _ in range(20)]
     assert any(len(k) == 2 for k in seen)       # both sources, cropped to the batch's shape
+
+
+def test_init_run_keeps_the_inference_band_unless_told_a_new_one(tmp_path):
+    """A fine-tune at a new size must be able to move the band that inference picks its size from."""
+    first = tiny_cfg(tmp_path, out=str(tmp_path / "first"), steps=2, ema=0.0)
+    train(first, two_rooms(), log=lambda s: None)
+    assert load_checkpoint(tmp_path / "first").arch.pixels_bounds == (42 * 56 // 2, 42 * 56)
+    same = tiny_cfg(tmp_path, out=str(tmp_path / "same"), steps=2, ema=0.0, size="84x56",
+                    init=str(tmp_path / "first"))
+    train(same, two_rooms(), log=lambda s: None)
+    assert load_checkpoint(tmp_path / "same").arch.pixels_bounds == (42 * 56 // 2, 42 * 56)
+    moved = tiny_cfg(tmp_path, out=str(tmp_path / "moved"), steps=2, ema=0.0, size="84x56",
+                     init=str(tmp_path / "first"), infer_pixels="2352,4704")
+    train(moved, two_rooms(), log=lambda s: None)
+    assert load_checkpoint(tmp_path / "moved").arch.pixels_bounds == (2352, 4704)
+    assert model.load(str(tmp_path / "moved")).predict(room(42, 56, 60, 0)["image"])["points"].shape == (42, 56, 3)
