@@ -81,6 +81,8 @@ rows = list(csv.DictReader(open(sys.argv[1])))
 for model in dict.fromkeys(r["model"] for r in rows):
     for group in ("S.FoV", "L.FoV", "Pano"):
         sel = [r for r in rows if r["model"] == model and r["group"] == group]
+        if not sel:
+            continue
         err = np.array([float(r["hfov_err_pct"]) for r in sel])
         pred = np.array([float(r["hfov_pred_deg"]) for r in sel])
         print(f"{model:>12} {group:5} n={len(sel):3d}  hFoV error median {np.median(err):6.1f} %  "
