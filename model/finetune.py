@@ -10,7 +10,7 @@ and the add-on use like the official ones, plus train_state.pt for `--resume`.
 The defaults follow the official recipe scaled to a short run: small learning rates (decoder
 2e-5, encoder 1e-6), encoder LayerNorms frozen, predicted (detached) rays for the conditioning
 (no GT-ray curriculum), gradient ×0.1 into the class tokens, EMA 0.999, and the checkpoint's own
-inference pixel band kept.
+inference pixel band kept (`--infer-pixels LOW,HIGH` sets a new one).
 """
 from __future__ import annotations
 

@@ -90,7 +90,7 @@ class TrainConfig:
     log_every: int = 10
     save_every: int = 500
     demo: bool = False                      # mark the written config.json as a demo model
-    infer_pixels: str | None = None         # "LOW,HIGH" inference pixel band (scratch runs only)
+    infer_pixels: str | None = None         # "LOW,HIGH" inference pixel band (default: derived, or the init's)
     stop_at: int | None = None              # save and stop at this step (resumable); not saved
     time_limit: float | None = None         # save and stop after this many seconds; not saved
     cache: bool = True
