@@ -3,7 +3,7 @@
 Ray fields of the official camera models (`model.cameras`) with realistic parameters at
 1000×1000 (the panorama at 1000×444), fitted by `fit_camera(kind="AUTO")`; the fitted camera is
 then rendered with Cycles (view direction per pixel, tiny box filter, EXR) and compared with the
-target rays. Goals (issue 4): OpenCV 0.10°, Fisheye624 0.15°, MEI 0.30°, panorama 0.10° (mean).
+target rays. Goals: OpenCV 0.10°, Fisheye624 0.15°, MEI 0.30°, panorama 0.10° (mean).
 With --osl the exact OSL rig is rendered too (Blender ≥ 4.5).
 
 Run: python bench/bench_camera_fit.py [--size 1000] [--render-size N] [--osl] [--no-render]
@@ -90,7 +90,7 @@ def main() -> None:
 
     import bpy  # noqa: F401  (Blender as a module)
     from unik3d_blender import compat, osl_rig
-    from unik3d_blender.lens import render_rays
+    from tests.ray_render import render_rays
 
     size = args.render_size or args.size
     print(f"\nrendered with Cycles at {size}×{size} (1 sample, box filter 0.01 px):")

@@ -17,8 +17,8 @@ def main() -> None:
     parser.add_argument("--size", default="160x120")
     parser.add_argument("--seed", type=int, default=1234)
     args = parser.parse_args()
-    from unik3d_blender.synth import cameras, writer
-    from unik3d_blender.synth.generate import Session, parse_size
+    from synth import cameras, writer
+    from synth.generate import Session, parse_size
 
     size = parse_size(args.size)
     t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""Training throughput: optimizer steps per second of `model.train` for an architecture, training
+"""Training throughput: optimizer steps per second of `training.train` for an architecture, training
 size and batch, on random in-memory samples (data pipeline included), and the peak RSS.
 
     python bench/bench_train.py [--arch vitt] [--size 224x168] [--batch 4] [--steps 20]
@@ -19,8 +19,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model.train import TrainConfig, train  # noqa: E402
-from model.train_data import SampleSet, parse_sizes  # noqa: E402
+from training.train import TrainConfig, train  # noqa: E402
+from training.train_data import SampleSet, parse_sizes  # noqa: E402
 
 
 def random_samples(hw: tuple[int, int], count: int = 8) -> SampleSet:

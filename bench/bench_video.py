@@ -4,14 +4,14 @@ over pure inference, and peak memory for a short vs a long shot (flat = streamin
     python bench/bench_video.py                       # all parts, small and modest on CPU
     python bench/bench_video.py --size 1280x720 --infer-ms 200 --long 300
     python bench/bench_video.py --real 4              # + the fixture network and the real
-                                                      #   worker's cancel latency (needs ../shared)
+                                                      #   worker's cancel latency
 
 "Inference" is a stand-in predictor that sleeps `--infer-ms` (a network's cost without burning
 the shared CPUs) and returns outputs shaped like the model's; `--real N` also times N frames of
 the actual network on the deterministic fixture weights. The whole path is the real one:
 PyAV decode → predict → npz → Blender ingest into the PC2 cache, keyframes and objects, with the
-worker replaced by a thread (`shot.threaded_runner`).
-Goals (issue 5): overhead ≤ 10 % of inference; peak memory 30 → 300 frames grows < 5 %.
+worker replaced by a thread (`tests/frame_runner.py`).
+Goals: overhead ≤ 10 % of inference; peak memory 30 → 300 frames grows < 5 %.
 """
 from __future__ import annotations
 
@@ -89,11 +89,12 @@ def run_pipeline(clip: Path, frames: list[int], predictor, cache: Path, **option
     """The real pipeline with `predictor` in a thread; returns timings."""
     import bpy
     from model import video as model_video
-    from unik3d_blender.video import reconstruct_video, shot
+    from tests.frame_runner import threaded_runner
+    from unik3d_blender.video import reconstruct_video
 
     bpy.ops.wm.read_homefile(use_empty=True)
     events: list[dict] = []
-    inner = shot.threaded_runner(lambda req, emit: model_video.predict_frames(predictor, req, emit))
+    inner = threaded_runner(lambda req, emit: model_video.predict_frames(predictor, req, emit))
 
     def runner(request, on_event):
         def record(msg):
@@ -135,9 +136,6 @@ def part_timing(args, tmp: Path) -> None:
 
 def part_real(args, tmp: Path) -> None:
     weights = fixture_weights(tmp / "fixture.safetensors")
-    if weights is None:
-        print("== real network: skipped (no ../shared/unik3d)")
-        return
     import model
     from model import video as model_video
     import torch
@@ -166,9 +164,6 @@ def part_real(args, tmp: Path) -> None:
 def part_cancel(args, tmp: Path) -> None:
     """ESC latency: the real worker process on fixture weights, cancelled mid-frame."""
     weights = fixture_weights(tmp / "fixture.safetensors")  # the same file part_real made, if it ran
-    if weights is None:
-        print("== cancel: skipped (no ../shared/unik3d)")
-        return
     import bpy
     from unik3d_blender import worker_client
     from unik3d_blender.video import make_strip_job

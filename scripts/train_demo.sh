@@ -16,11 +16,11 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
 # 1. Data (docs/DATASET.md): training seed 1000; held out (never used in training): seed 99, and
 #    the larger seed-98 set made after training.
 [ -f "$DATA/train_a/meta.json" ] || \
-  $PY -m unik3d_blender.synth --out "$DATA/train_a" --count 1500 --seed 1000 --size 160x120 --threads 1
+  $PY -m synth --out "$DATA/train_a" --count 1500 --seed 1000 --size 160x120 --threads 1
 [ -f "$DATA/val/meta.json" ] || \
-  $PY -m unik3d_blender.synth --out "$DATA/val" --count 120 --seed 99 --size 160x120 --threads 1
+  $PY -m synth --out "$DATA/val" --count 120 --seed 99 --size 160x120 --threads 1
 [ -f "$DATA/test98/meta.json" ] || \
-  $PY -m unik3d_blender.synth --out "$DATA/test98" --count 300 --seed 98 --size 160x120 --threads 1
+  $PY -m synth --out "$DATA/test98" --count 300 --seed 98 --size 160x120 --threads 1
 
 # 2. Training, in three phases (model card, "Training"). Our additions to the paper's recipe for
 #    this small from-scratch case: the full gradient into the class tokens (--token-grad 1.0)
@@ -29,20 +29,20 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
 #     8 blocks, 3 heads) and a D=96 decoder at 112x84, batch 4, AdamW lr 3e-4 (warm-up 300,
 #     cosine), EMA 0.999. With the panoramas in the batches from the start, this camera head
 #     settles on one FoV for every image (model card, "What we found").
-$PY -m model.train --data "$DATA/train_a" --groups pinhole,fisheye --out "$RUN/stage1" --arch c192-l8-h3-d96 \
+$PY -m training.train --data "$DATA/train_a" --groups pinhole,fisheye --out "$RUN/stage1" --arch c192-l8-h3-d96 \
   --size 112x84 --batch 4 --steps 12500 --lr 3e-4 --encoder-lr 3e-4 --warmup 300 --ema 0.999 \
   --threads 2 --log-every 100 --save-every 1000 --save-fp16 --demo --seed 0 --token-grad 1.0 \
   --fov-weight 1.0
 #  b) Then all three groups, panoramas in their own 2:1 batches (140x70): once pinholes and
 #     fisheyes are told apart, the panoramas separate too. Three runs, each from the last.
 ALL=(--size 112x84,140x70 --batch 4 --threads 2 --token-grad 1.0)
-$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage1" --out "$RUN/stage2" \
+$PY -m training.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage1" --out "$RUN/stage2" \
   --steps 1500 --lr 1e-4 --encoder-lr 1e-4 --warmup 100 --ema 0.995 --log-every 100 \
   --save-every 500 --seed 1 --fov-weight 1.0
-$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage2" --out "$RUN/stage3" \
+$PY -m training.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage2" --out "$RUN/stage3" \
   --steps 6000 --lr 2e-4 --encoder-lr 2e-4 --warmup 200 --ema 0.998 --log-every 200 \
   --save-every 1000 --seed 2 --fov-weight 1.5 --gt-tau 1500
-$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage3" --out "$RUN/stage4" \
+$PY -m training.train "${ALL[@]}" --data "$DATA/train_a" --init "$RUN/stage3" --out "$RUN/stage4" \
   --steps 12000 --lr 2e-4 --encoder-lr 2e-4 --warmup 200 --ema 0.999 --log-every 200 \
   --save-every 2000 --seed 3 --fov-weight 1.5 --gt-tau 1500 --save-fp16 --demo
 #  c) The pinhole FoV is the hardest to read, so stage 5 sees the pinholes twice as often (a
@@ -63,16 +63,16 @@ for s in meta["samples"]:
 with open(os.path.join(dst, "meta.json"), "w") as fh:
     json.dump(meta, fh)
 PY_EOF
-$PY -m model.train "${ALL[@]}" --data "$DATA/train_a" "$DATA/train_a_pinholes" --init "$RUN/stage4" \
+$PY -m training.train "${ALL[@]}" --data "$DATA/train_a" "$DATA/train_a_pinholes" --init "$RUN/stage4" \
   --out "$RUN/final" --steps 12000 --lr 1.5e-4 --encoder-lr 1.5e-4 --warmup 200 --ema 0.999 \
   --log-every 200 --save-every 2000 --seed 4 --fov-weight 2.0 --gt-tau 300 --save-fp16 --demo
 RUN="$RUN/final"
 
 # 3. Held-out evaluation next to the baselines of train_a: constant (mean camera, mean distance)
 #    and per-group (the same means per metric group, told the group); then the camera checks of
-#    issue 7 from the per-sample CSV: median hFoV error per group, the panoramas' hFoV.
+#    of the model card from the per-sample CSV: median hFoV error per group, the panoramas' hFoV.
 for SET in val test98; do
-  $PY -m model.evaluate --weights "$RUN" --baseline "$DATA/train_a" --data "$DATA/$SET" \
+  $PY -m training.evaluate --weights "$RUN" --baseline "$DATA/train_a" --data "$DATA/$SET" \
     --csv "$RUN/eval_$SET.csv" --plot "$RUN/eval_$SET.png" --quiet | tee "$RUN/eval_$SET.txt"
   $PY - "$RUN/eval_$SET.csv" <<'EOF' | tee -a "$RUN/eval_$SET.txt"
 import csv, sys

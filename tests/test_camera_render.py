@@ -1,7 +1,7 @@
 """Render-verified cameras: Cycles (CPU, 1 sample, tiny box filter, EXR) draws each pixel's view
 direction and we compare it with what camera_rays / fit_camera claim.
 
-The world shader's colour is the incoming direction (lens.render_rays), so a render *is*
+The world shader's colour is the incoming direction (tests/ray_render.py), so a render *is*
 the camera's ray field as Blender really uses it. Tiny resolutions keep each render well under a
 second (the OSL rig: a few seconds for the shader JIT).
 """
@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from unik3d_blender.camera_fit import angles_deg, fit_camera
-from unik3d_blender.lens import camera_props, rays_from_props, render_rays
+from unik3d_blender.lens import camera_props, rays_from_props
+from tests.ray_render import render_rays
 from tests.test_camera_fit import _make_camera as _camera
 
 W, H = 32, 24
@@ -144,7 +145,8 @@ sys.path.insert(0, sys.argv[1])
 import numpy as np
 import bpy
 from unik3d_blender.camera_fit import angles_deg, fit_camera
-from unik3d_blender.lens import rays_from_props, render_rays
+from unik3d_blender.lens import rays_from_props
+from tests.ray_render import render_rays
 cases = json.loads(sys.argv[2])
 out = {"version": list(bpy.app.version)}
 for name, props in cases.items():

@@ -12,7 +12,6 @@ card), so it is tested with its known camera, as scripts/demo.sh runs it.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +40,7 @@ def predictor():
 
 
 def _central_hfov_deg(rays: np.ndarray) -> float:
-    from model.evaluate import central_hfov_deg
+    from training.evaluate import central_hfov_deg
     return central_hfov_deg(rays, np.isfinite(rays).all(-1))
 
 

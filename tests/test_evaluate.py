@@ -19,7 +19,7 @@ def dataset(tmp_path_factory):
     stay out of each other's way)."""
     pytest.importorskip("bpy")
     out = tmp_path_factory.mktemp("eval_set")
-    run = subprocess.run([sys.executable, "-m", "unik3d_blender.synth", "--out", str(out), "--count", "3",
+    run = subprocess.run([sys.executable, "-m", "synth", "--out", str(out), "--count", "3",
                           "--seed", "21", "--size", "40x30"], cwd=ROOT, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
     return out
@@ -32,9 +32,9 @@ def _oracle(sample, scale=1.0):
 
 
 def test_oracle_scores_perfectly_and_scale_error_shows_only_in_metric_terms(dataset):
-    from model.dataset import SynthDataset
-    from model.evaluate import evaluate
-    from model.metrics import aggregate
+    from training.dataset import SynthDataset
+    from training.evaluate import evaluate
+    from training.metrics import aggregate
     samples = list(SynthDataset(dataset))
     rows, curves = evaluate(_oracle, samples, "oracle")
     agg = aggregate(rows)
@@ -57,8 +57,8 @@ def test_oracle_scores_perfectly_and_scale_error_shows_only_in_metric_terms(data
 
 
 def test_per_group_baseline_is_the_group_training_mean(dataset):
-    from model.dataset import SynthDataset
-    from model.evaluate import constant_baseline, evaluate
+    from training.dataset import SynthDataset
+    from training.evaluate import constant_baseline, evaluate
     samples = list(SynthDataset(dataset))
     # One sample per group: its own rays are the mean camera, so ρ_A is perfect, and the distance
     # is that sample's mean distance, whose A.Rel is computed here by hand.
@@ -74,8 +74,8 @@ def test_per_group_baseline_is_the_group_training_mean(dataset):
 
 
 def test_blind_constant_is_one_mean_camera_and_distance_for_every_image(dataset):
-    from model.dataset import SynthDataset
-    from model.evaluate import constant_baseline
+    from training.dataset import SynthDataset
+    from training.evaluate import constant_baseline
     samples = list(SynthDataset(dataset))
     pinhole, fisheye, pano = samples
     # Trained on one image, the blind constant gives back that image's rays at its own size
@@ -102,7 +102,7 @@ def test_blind_constant_is_one_mean_camera_and_distance_for_every_image(dataset)
 def test_cli_with_fixture_weights_prints_table_csv_and_plot(dataset, fixture_checkpoint, tmp_path):
     weights = fixture_checkpoint("vits")
     csv_path, plot_path = tmp_path / "eval.csv", tmp_path / "eval.png"
-    run = subprocess.run([sys.executable, "-m", "model.evaluate", "--weights", str(weights), "--data", str(dataset),
+    run = subprocess.run([sys.executable, "-m", "training.evaluate", "--weights", str(weights), "--data", str(dataset),
                           "--baseline", str(dataset), "--csv", str(csv_path), "--plot", str(plot_path),
                           "--resolution-level", "0", "--quiet"],
                          cwd=ROOT, capture_output=True, text=True)
@@ -126,7 +126,7 @@ def test_cli_with_fixture_weights_prints_table_csv_and_plot(dataset, fixture_che
 
 
 def test_cli_bad_input_is_one_line(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "model.evaluate", "--weights", "x.safetensors",
+    run = subprocess.run([sys.executable, "-m", "training.evaluate", "--weights", "x.safetensors",
                           "--data", str(tmp_path / "missing")], cwd=ROOT, capture_output=True, text=True)
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and "dataset folder not found" in run.stderr

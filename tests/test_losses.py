@@ -1,12 +1,13 @@
-"""The training losses (SPEC §6) on constructed cases with hand-computed values."""
+"""The training losses on constructed cases with hand-computed values."""
 from __future__ import annotations
 
 import math
 
 import pytest
-import torch
 
-from model import losses
+torch = pytest.importorskip("torch", reason="torch is not installed here (scripts/setup.sh installs it)")
+
+from training import losses  # noqa: E402
 
 FLOOR = math.sqrt(1e-4)   # what a perfect prediction costs per term
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from model import metrics as M
+from training import metrics as M
 from model.errors import UniK3DError
 
 

@@ -30,8 +30,8 @@ CASES = [
 def rendered(tmp_path_factory):
     """Every case rendered once in one Blender session: {name: (arrays, info)}."""
     pytest.importorskip("bpy")
-    from unik3d_blender.synth.generate import Session
-    from unik3d_blender.synth import writer
+    from synth.generate import Session
+    from synth import writer
     session = Session(work_dir=str(tmp_path_factory.mktemp("synth_work")))
     out = {}
     folder = tmp_path_factory.mktemp("synth_set")
@@ -82,7 +82,7 @@ def test_room_surfaces_are_their_planes(rendered, name):
 
 
 def test_depth_is_z_and_mask_marks_surfaces(rendered):
-    for name, (arrays, info) in ((k, v) for k, v in rendered.items() if not k.startswith("_")):
+    for name, (arrays, _) in ((k, v) for k, v in rendered.items() if not k.startswith("_")):
         mask, dist, depth, rays = arrays["mask"], arrays["distance"], arrays["depth"], arrays["rays"]
         assert mask.dtype == bool and dist.dtype == np.float32
         assert np.isfinite(dist[mask]).all() and (dist[mask] > 0).all(), name
@@ -109,7 +109,7 @@ def test_aov_and_position_rays_agree(rendered):
 
 
 def _official_rays(cam: dict, w: int, h: int) -> np.ndarray:
-    """SPEC §5 unprojection of the pixel-centre grid (u = 0.5..W−0.5), written out in numpy."""
+    """The official unprojection of the pixel-centre grid (u = 0.5..W−0.5), written out in numpy."""
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     p = cam["params"]
     if cam["name"] == "Pinhole":
@@ -167,7 +167,7 @@ def test_fisheye_fov_is_as_sampled(rendered):
 def test_camera_rays_of_the_blender_camera_match_rendered_rays(rendered, name, bpy_fresh):
     """The rig issue's camera → rays function reproduces the stored GT rays within 0.05°."""
     from unik3d_blender.lens import camera_rays
-    from unik3d_blender.synth.cameras import apply_camera
+    from synth.cameras import apply_camera
     arrays, info = rendered[name]
     spec = {"blender": info["camera"]["blender"]}
     data = bpy_fresh.data.cameras.new("check")
@@ -188,7 +188,7 @@ def test_camera_rays_of_the_blender_camera_match_rendered_rays(rendered, name, b
 
 
 def test_dataset_reader_round_trip(rendered):
-    from model.dataset import SynthDataset, list_samples
+    from training.dataset import SynthDataset, list_samples
     folder = rendered["_folder"]
     ds = SynthDataset(folder)
     assert len(ds) == len(CASES)
@@ -204,7 +204,7 @@ def test_dataset_reader_round_trip(rendered):
 
 
 def test_dataset_reader_errors(tmp_path):
-    from model.dataset import SynthDataset
+    from training.dataset import SynthDataset
     from model.errors import UniK3DError
     with pytest.raises(UniK3DError, match="not found"):
         SynthDataset(tmp_path / "nope")
@@ -216,7 +216,7 @@ def test_dataset_reader_errors(tmp_path):
 
 
 def test_same_seed_same_sample(tmp_path, bpy_fresh):
-    from unik3d_blender.synth.generate import Session
+    from synth.generate import Session
     first = Session(work_dir=str(tmp_path)).sample(3, 5, "fisheye", (32, 24))
     second = Session(work_dir=str(tmp_path)).sample(3, 5, "fisheye", (32, 24))
     assert first[1]["camera"] == second[1]["camera"] and first[1]["scene"] == second[1]["scene"]
@@ -230,7 +230,7 @@ def test_same_seed_same_sample(tmp_path, bpy_fresh):
 def test_cli_writes_a_dataset_and_rejects_bad_input(tmp_path):
     pytest.importorskip("bpy")
     out = tmp_path / "set"
-    run = subprocess.run([sys.executable, "-m", "unik3d_blender.synth", "--out", str(out), "--count", "3",
+    run = subprocess.run([sys.executable, "-m", "synth", "--out", str(out), "--count", "3",
                           "--seed", "1", "--size", "32x24"], cwd=ROOT, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
     meta = json.loads((out / "meta.json").read_text())
@@ -238,7 +238,7 @@ def test_cli_writes_a_dataset_and_rejects_bad_input(tmp_path):
     assert all((out / f"{e['id']}{ext}").exists() for e in meta["samples"] for ext in (".png", ".npz", ".json"))
     for args, word in ((["--size", "32"], "--size"), (["--groups", "pinhole,tele"], "--groups"),
                        (["--count", "0"], "--count")):
-        bad = subprocess.run([sys.executable, "-m", "unik3d_blender.synth", "--out", str(tmp_path / "x"),
+        bad = subprocess.run([sys.executable, "-m", "synth", "--out", str(tmp_path / "x"),
                               "--count", "1", *args], cwd=ROOT, capture_output=True, text=True)
         assert bad.returncode == 2
         lines = bad.stderr.strip().splitlines()

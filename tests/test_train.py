@@ -6,17 +6,18 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
-import model
-from model import losses
-from model.config import ARCHS, arch_from_config, arch_from_shapes
-from model.errors import UniK3DError
-from model.network import UniK3D, expected_shapes
-from model.train import (TrainConfig, forward_train, grad_scale, gt_probability, lr_factor, main,
+torch = pytest.importorskip("torch", reason="torch is not installed here (scripts/setup.sh installs it)")
+
+import model  # noqa: E402
+from training import losses  # noqa: E402
+from model.config import ARCHS, arch_from_config, arch_from_shapes  # noqa: E402
+from model.errors import UniK3DError  # noqa: E402
+from model.network import UniK3D, expected_shapes  # noqa: E402
+from training.train import (TrainConfig, forward_train, grad_scale, gt_probability, lr_factor, main,  # noqa: E402
                          parse_arch, read_state, train)
-from model.train_data import Augment, SampleSet, make_example, read_finetune_sample, scan_folder, scan_folders
-from model.weights import config_for, load_checkpoint, write_checkpoint
+from training.train_data import Augment, SampleSet, make_example, read_finetune_sample, scan_folder, scan_folders  # noqa: E402
+from model.weights import config_for, load_checkpoint, write_checkpoint  # noqa: E402
 
 TINY = "c32-l4-h2-d32"
 SIZE = "56x42"
@@ -323,11 +324,11 @@ def test_finetune_reader_needs_a_camera(tmp_path):
 
 
 def test_finetune_command_lowers_the_loss_and_writes_a_loadable_checkpoint(tmp_path, capsys):
-    from model.finetune import main as finetune_main
+    from training.finetune import main as finetune_main
     torch.manual_seed(0)
     arch = parse_arch(TINY)
     base = UniK3D(arch)
-    from model.train import init_weights
+    from training.train import init_weights
     init_weights(base, 3)
     start = tmp_path / "start"
     write_checkpoint(base.state_dict(), start, arch)
@@ -351,7 +352,7 @@ def test_finetune_command_lowers_the_loss_and_writes_a_loadable_checkpoint(tmp_p
 
 
 def test_finetune_needs_weights(tmp_path, capsys):
-    from model.finetune import main as finetune_main
+    from training.finetune import main as finetune_main
     assert finetune_main(["--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "--weights" in capsys.readouterr().err
 
@@ -369,7 +370,7 @@ def test_vitt_is_recognised_from_shapes_and_config():
 
 
 def test_non_finite_updates_are_skipped_then_refused(tmp_path, monkeypatch):
-    import model.train as mt
+    import training.train as mt
     real = mt.losses.total_loss
     calls = {"n": 0}
 
@@ -394,7 +395,7 @@ def test_non_finite_updates_are_skipped_then_refused(tmp_path, monkeypatch):
 def test_accumulation_averages_the_gradients_of_its_batches():
     from contextlib import nullcontext
 
-    from model.train import _accumulate, init_weights
+    from training.train import _accumulate, init_weights
     ex = [make_example(room(42, 56, a, i), (42, 56), np.random.default_rng(i)) for i, a in enumerate((60, 90))]
     batches = [{k: v[None] for k, v in e.items()} for e in ex]
 
@@ -436,7 +437,7 @@ def test_validation_loss_is_reported_and_recorded(tmp_path):
 
 
 def test_big_samples_are_downscaled_once_on_reading(tmp_path):
-    from model.train_data import shrink
+    from training.train_data import shrink
     big = room(84, 112, 70, 9)
     small = shrink(check(big), 56)
     assert small["image"].shape == (42, 56, 3)
@@ -453,12 +454,12 @@ def test_big_samples_are_downscaled_once_on_reading(tmp_path):
 
 
 def check(sample):
-    from model.train_data import check_sample
+    from training.train_data import check_sample
     return check_sample({k: v for k, v in sample.items() if k != "f"})
 
 
 def test_mixed_batches_crop_every_kind_of_sample_to_one_shape():
-    from model.train_data import Batcher
+    from training.train_data import Batcher
     photo, pano = room(42, 56, 60, 0), room(28, 56, 90, 1)
     samples = SampleSet.from_samples([photo, pano])
     sizes = [(42, 56), (28, 56)]

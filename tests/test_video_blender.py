@@ -19,6 +19,7 @@ pytest.importorskip("av")
 bpy = pytest.importorskip("bpy")
 
 from model import video as model_video  # noqa: E402
+from tests.frame_runner import threaded_runner  # noqa: E402
 from tests.test_video import FakePredictor, frame_image, make_clip  # noqa: E402
 from tests.test_video import frame_number as frame_number_of  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402
@@ -30,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class FakeRunner:
-    """`predict_frames` on the FakePredictor through `shot.threaded_runner` (a thread beside
-    Blender, events handled on the main thread, errors as ok:false replies, as over the worker
+    """`predict_frames` on the FakePredictor through `tests.frame_runner.threaded_runner` (a thread
+    beside Blender, events handled on the main thread, errors as ok:false replies, as over the worker
     protocol). `cancel_after=k` stops the work right after its k-th finished frame, as a kill of
     the worker there would (frames after k are never written)."""
 
@@ -54,7 +55,7 @@ class FakeRunner:
 
     def __call__(self, request: dict, on_event) -> dict:
         self.requests.append(request)
-        return shot.threaded_runner(self._predict)(request, on_event)
+        return threaded_runner(self._predict)(request, on_event)
 
     def computed_frames(self) -> list[int]:
         return [frame_number_from_red(c["red"]) for c in self.predictor.calls]
@@ -219,7 +220,8 @@ def test_step_samples_every_nth_frame_on_its_timeline_frame(bpy_fresh, clip, tmp
         np.testing.assert_allclose(evaluated_positions(mesh, scene, t), expected_positions(v), atol=1e-6)
     # Between samples the cache interpolates linearly.
     mid = 0.5 * (expected_positions(1) + expected_positions(4))
-    np.testing.assert_allclose(evaluated_positions(mesh, scene, 6), expected_positions(1) + (mid - expected_positions(1)) * 2 / 3, atol=1e-5)
+    np.testing.assert_allclose(evaluated_positions(mesh, scene, 6),
+                               expected_positions(1) + (mid - expected_positions(1)) * 2 / 3, atol=1e-5)
 
 
 def test_cancel_keeps_a_playable_prefix_and_resume_finishes_identically(bpy_fresh, clip, tmp_path):

@@ -259,7 +259,7 @@ def rig_rays(camera_data: Any, width: int, height: int) -> np.ndarray:
     image = bpy.data.images.get(image_name) if image_name else None
     if image is None:
         raise AddonError(f"camera {camera_data.name!r} is CUSTOM but not a UniK3D ray-map rig; "
-                         "its rays are only known by rendering (lens.render_rays)")
+                         "its rays are only known by rendering (tests/ray_render.py)")
     w0, h0 = image.size
     px = np.empty(w0 * h0 * 4, dtype=np.float32)
     image.pixels.foreach_get(px)

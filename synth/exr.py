@@ -8,7 +8,7 @@ import struct
 
 import numpy as np
 
-from ..errors import AddonError
+from unik3d_blender.errors import AddonError
 
 _MAGIC = 20000630
 _DTYPES = {0: np.dtype("<u4"), 1: np.dtype("<f2"), 2: np.dtype("<f4")}

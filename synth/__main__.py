@@ -1,4 +1,4 @@
-"""CLI: python -m unik3d_blender.synth --out DIR --count N --seed S [--size WxH] [--groups ...]"""
+"""CLI: python -m synth --out DIR --count N --seed S [--size WxH] [--groups ...]"""
 from __future__ import annotations
 
 import argparse
@@ -6,7 +6,7 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m unik3d_blender.synth",
+    parser = argparse.ArgumentParser(prog="python -m synth",
                                      description="Render synthetic RGB + ground-truth rays/distance/depth.")
     parser.add_argument("--out", required=True, help="dataset folder (created)")
     parser.add_argument("--count", type=int, required=True, help="number of samples")
@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
     parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
     args = parser.parse_args(argv)
-    from ..errors import AddonError
+    from unik3d_blender.errors import AddonError
     try:
         from . import cameras
         from .generate import generate, parse_groups, parse_size

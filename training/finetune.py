@@ -1,6 +1,6 @@
 """Fine-tune a UniK3D checkpoint (official or ours) on your own RGB + depth/distance + camera data.
 
-    python -m model.finetune --weights WEIGHTS --data DIR [DIR ...] --out OUT [--steps 1000]
+    python -m training.finetune --weights WEIGHTS --data DIR [DIR ...] --out OUT [--steps 1000]
 
 WEIGHTS is anything `model.load` accepts that is local (a .safetensors file, a snapshot folder,
 or a hub id already in the Hugging Face cache). The data layout is in docs/FINETUNE.md. OUT gets a
@@ -18,7 +18,7 @@ import argparse
 import sys
 from typing import Sequence
 
-from .errors import UniK3DError
+from model.errors import UniK3DError
 from .train import TrainConfig, run_cli
 
 FINETUNE_DEFAULTS = TrainConfig(
@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UniK3DError("--data: name at least one folder in the docs/FINETUNE.md layout")
         return cfg
 
-    return run_cli(argv, FINETUNE_DEFAULTS, "python -m model.finetune",
+    return run_cli(argv, FINETUNE_DEFAULTS, "python -m training.finetune",
                    "Fine-tune a UniK3D checkpoint on RGB + depth/distance + camera samples.",
                    extra, adjust)
 

@@ -1,7 +1,7 @@
-"""Reader of the synthetic dataset folder written by `python -m unik3d_blender.synth`
+"""Reader of the synthetic dataset folder written by `python -m synth`
 (format: docs/DATASET.md). numpy (+ pillow for the PNG) only; torch is never imported here.
 
-    from model.dataset import SynthDataset
+    from training.dataset import SynthDataset
     ds = SynthDataset("data/synth")            # all samples, or groups=("fisheye",)
     s = ds[0]   # {"id", "image", "rays", "distance", "depth", "mask", "object_index", "info", ...}
 """
@@ -13,8 +13,8 @@ from typing import Iterable
 
 import numpy as np
 
-from .errors import UniK3DError
-from .images import load_image
+from model.errors import UniK3DError
+from model.images import load_image
 
 FORMAT = "unik3d-synth"
 ARRAY_KEYS = ("rays", "distance", "depth", "mask", "object_index")

@@ -10,7 +10,7 @@ from typing import Callable, Sequence
 import bpy
 import numpy as np
 
-from ..errors import AddonError
+from unik3d_blender.errors import AddonError
 from . import cameras, materials, render, scenes, writer
 
 

@@ -18,7 +18,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from .errors import UniK3DError
+from model.errors import UniK3DError
 
 __all__ = [
     "GROUPS", "RHO_MAX_DEG", "delta1", "ssi_align", "delta1_ssi", "abs_rel", "rmse",

@@ -1,6 +1,6 @@
-"""Training UniK3D with the paper's losses (SPEC §6), from scratch or from a checkpoint.
+"""Training UniK3D with the paper's losses, from scratch or from a checkpoint.
 
-    python -m model.train --data DIR [DIR ...] --out OUT [--arch vitt] [--steps 2000]
+    python -m training.train --data DIR [DIR ...] --out OUT [--arch vitt] [--steps 2000]
                           [--size 224x168,280x140] [--batch 4] [--device cpu|cuda] [--resume]
 
 OUT receives `config.json` + `model.safetensors` (the official HF layout; the EMA weights unless
@@ -29,18 +29,18 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
 from . import losses
-from .angular import ray_field
-from .config import ARCHS, Arch, default_output_idx
+from model.angular import ray_field
+from model.config import ARCHS, Arch, default_output_idx
 from .ema import EMA
-from .errors import UniK3DError
-from .network import UniK3D
+from model.errors import UniK3DError
+from model.network import UniK3D
 from .train_data import Augment, Batcher, Prefetcher, SampleSet, parse_sizes, scan_folders
 
 STATE_FILE = "train_state.pt"
@@ -174,7 +174,7 @@ def gt_probability(step: int, tau: float) -> float:
 @torch.no_grad()
 def init_weights(net: UniK3D, seed: int = 0) -> None:
     """From-scratch init: truncated-normal (0.02) Linear weights and embeddings, zero biases;
-    LayerScale gains and conv layers keep the values the modules set (SPEC §2.1)."""
+    LayerScale gains and conv layers keep the values the modules set."""
     gen = torch.Generator().manual_seed(seed)
 
     def tn(t: torch.Tensor, std: float = 0.02) -> None:
@@ -205,7 +205,8 @@ def parse_arch(text: str) -> Arch:
         return ARCHS[text]
     m = re.fullmatch(r"c(\d+)-l(\d+)-h(\d+)-d(\d+)", str(text))
     if not m:
-        raise UniK3DError(f"--arch {text!r}: choose from {', '.join(ARCHS)} or write c<width>-l<blocks>-h<heads>-d<width>")
+        raise UniK3DError(f"--arch {text!r}: choose from {', '.join(ARCHS)} "
+                          "or write c<width>-l<blocks>-h<heads>-d<width>")
     c, depth, heads, d = (int(g) for g in m.groups())
     if depth < 4 or depth % 4 or c % heads or c % 32 or d % 32:
         raise UniK3DError(f"--arch {text}: need blocks a multiple of 4, width divisible by the heads, "
@@ -232,7 +233,7 @@ def inference_pixels(cfg: TrainConfig) -> tuple[int, int]:
 def build_model(cfg: TrainConfig) -> tuple[UniK3D, str]:
     """The network to train (on CPU) and a description of where its weights came from."""
     if cfg.init:
-        from .weights import load_checkpoint
+        from model.weights import load_checkpoint
         ckpt = load_checkpoint(cfg.init)
         arch = ckpt.arch
         if cfg.infer_pixels:
@@ -296,7 +297,7 @@ def lr_factor(step: int, total: int, warmup: int, base: float, final: float) -> 
 # ---------------------------------------------------------------------------- checkpoints
 
 def checkpoint_config(net: UniK3D, cfg: TrainConfig, step: int, source: str, extra: dict | None = None) -> dict:
-    from .weights import config_for
+    from model.weights import config_for
     config = config_for(net.arch)
     config["training"] = {"step": step, "steps": cfg.steps, "init": source, "data": list(cfg.data),
                           "size": cfg.size, "batch": cfg.batch, "ema": cfg.ema if not cfg.save_raw else 0.0,
@@ -308,7 +309,7 @@ def checkpoint_config(net: UniK3D, cfg: TrainConfig, step: int, source: str, ext
 
 def save(out: Path, net: UniK3D, ema: EMA | None, opt: torch.optim.Optimizer, step: int,
          cfg: TrainConfig, batcher: Batcher | Prefetcher, source: str, extra: dict | None = None) -> None:
-    from .weights import write_checkpoint
+    from model.weights import write_checkpoint
     weights = ema.weights(net) if ema is not None and not cfg.save_raw else net.state_dict()
     if cfg.save_fp16:
         weights = {k: v.half() if v.is_floating_point() else v for k, v in weights.items()}
@@ -355,7 +356,7 @@ def _fmt_time(seconds: float) -> str:
 
 
 def _device(name: str) -> torch.device:
-    from .predictor import resolve_device
+    from model.predictor import resolve_device
     dev = resolve_device(name)
     if dev.type == "mps":
         raise UniK3DError("training on MPS is not supported here (use cpu or cuda)")
@@ -587,7 +588,7 @@ def _train(cfg: TrainConfig, samples: SampleSet | None, state: dict | None, out:
 # ------------------------------------------------------------------------------------ CLI
 
 def add_arguments(parser: argparse.ArgumentParser, defaults: TrainConfig) -> None:
-    """Options shared by `model.train` and `model.finetune`; every default is None so that a
+    """Options shared by `training.train` and `training.finetune`; every default is None so that a
     resumed run only changes what the command line names."""
     a = parser.add_argument
     a("--data", nargs="+", help="dataset folder(s): synthetic (ID.png + ID.npz) or docs/FINETUNE.md layout")
@@ -689,7 +690,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.add_argument("--arch", help=f"architecture to train from scratch: {', '.join(ARCHS)} (default vitt)")
         parser.add_argument("--init", help="start from these weights instead of a random init")
 
-    return run_cli(argv, TrainConfig(), "python -m model.train",
+    return run_cli(argv, TrainConfig(), "python -m training.train",
                    "Train UniK3D with the paper's losses on dataset folders.", extra)
 
 

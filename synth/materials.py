@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import bpy
 
-from .. import compat
+from unik3d_blender import compat
 
 RAY_AOV = "ray"
 TEXTURES = ("checker", "brick", "noise", "wave", "voronoi", "magic", "stripes", "plain")

@@ -1,4 +1,4 @@
-"""The paper's training losses with the official weights and details (SPEC §6).
+"""The paper's training losses with the official weights and details.
 
 All functions take network-resolution tensors: rays (B, 3, H, W), distances and confidences
 (B, 1, H, W) or (B, H, W), and a boolean validity mask broadcastable to (B, H, W). Ground truth
@@ -163,7 +163,7 @@ def fov_loss(pred_hfov: torch.Tensor, gt_rays: torch.Tensor, max_target: float |
     and the GT rays' one, in the logit space of hFoV / 360° where the module predicts it, so a
     panorama's 360° pulls as hard as a 60° photo's. Our addition for small from-scratch models,
     whose camera head otherwise settles on one FoV for every image. Samples whose GT FoV is
-    above `max_target` (radians) are left out (see `--fov-max-deg` in model.train)."""
+    above `max_target` (radians) are left out (see `--fov-max-deg` in training.train)."""
     target = rays_hfov(gt_rays.detach())
     has = torch.isfinite(target)
     if max_target is not None:

@@ -196,7 +196,8 @@ def room(b: Builder, camera_height=(1.0, 1.9)) -> dict:
             tops.append((p, size * 0.6, top_z))
         elif kind == "cabinet":
             top_z = rng.uniform(0.5, 2.0)
-            b.add(f"cabinet_{i}", [box((p[0] - size, p[1] - size * 0.5, 0), (p[0] + size, p[1] + size * 0.5, top_z), yaw)])
+            b.add(f"cabinet_{i}", [box((p[0] - size, p[1] - size * 0.5, 0),
+                                       (p[0] + size, p[1] + size * 0.5, top_z), yaw)])
             tops.append((p, size * 0.4, top_z))
         elif kind == "column":
             b.add(f"column_{i}", [cylinder((p[0], p[1], 0), size * 0.4, h)])
@@ -216,7 +217,8 @@ def room(b: Builder, camera_height=(1.0, 1.9)) -> dict:
             if p is None:
                 continue
         if rng.random() < 0.5:
-            b.add(f"clutter_{i}", [box((p[0] - s, p[1] - s * 0.7, z), (p[0] + s, p[1] + s * 0.7, z + s * 1.5), rng.uniform(0, 3))])
+            b.add(f"clutter_{i}", [box((p[0] - s, p[1] - s * 0.7, z), (p[0] + s, p[1] + s * 0.7, z + s * 1.5),
+                                       rng.uniform(0, 3))])
         else:
             b.add(f"clutter_{i}", [sphere((p[0], p[1], z + s), s, steps=3)])
     for _ in range(int(rng.integers(1, 3))):
@@ -243,7 +245,8 @@ def outdoor(b: Builder, camera_height=(1.4, 6.0)) -> dict:
             continue
         keep_out.append((p[0], p[1], max(fw, fd) / 2))
         height = rng.uniform(4, 35)
-        b.add(f"building_{i}", [box((p[0] - fw / 2, p[1] - fd / 2, 0), (p[0] + fw / 2, p[1] + fd / 2, height), rng.uniform(0, math.pi))],
+        b.add(f"building_{i}", [box((p[0] - fw / 2, p[1] - fd / 2, 0), (p[0] + fw / 2, p[1] + fd / 2, height),
+                                    rng.uniform(0, math.pi))],
               kinds=("brick", "checker", "stripes", "wave", "plain", "noise"), scale=(0.2, 1.0))
     for i in range(int(rng.integers(3, 12))):
         r, a = rng.uniform(4, 35), rng.uniform(0, 2 * math.pi)
@@ -251,13 +254,15 @@ def outdoor(b: Builder, camera_height=(1.4, 6.0)) -> dict:
         kind = rng.choice(["tree", "pole", "block", "ball"])
         if kind == "tree":
             th = rng.uniform(1.5, 4.0)
-            b.add(f"tree_{i}", [cylinder((p[0], p[1], 0), 0.15, th, 8), sphere((p[0], p[1], th + 0.8), rng.uniform(0.8, 2.0))],
+            b.add(f"tree_{i}", [cylinder((p[0], p[1], 0), 0.15, th, 8),
+                                sphere((p[0], p[1], th + 0.8), rng.uniform(0.8, 2.0))],
                   kinds=("noise", "voronoi", "magic"))
         elif kind == "pole":
             b.add(f"pole_{i}", [cylinder((p[0], p[1], 0), 0.08, rng.uniform(3, 7), 8)])
         elif kind == "block":
             s = rng.uniform(0.5, 2.0, 3)
-            b.add(f"block_{i}", [box((p[0] - s[0], p[1] - s[1], 0), (p[0] + s[0], p[1] + s[1], s[2]), rng.uniform(0, 3))])
+            b.add(f"block_{i}", [box((p[0] - s[0], p[1] - s[1], 0), (p[0] + s[0], p[1] + s[1], s[2]),
+                                     rng.uniform(0, 3))])
         else:
             s = rng.uniform(0.3, 1.5)
             b.add(f"ball_{i}", [sphere((p[0], p[1], s), s)])

@@ -1,6 +1,6 @@
 """Evaluate checkpoints on a synthetic dataset folder with the paper's metrics.
 
-    python -m model.evaluate --weights W [--weights W2 ...] --data DIR [--csv out.csv]
+    python -m training.evaluate --weights W [--weights W2 ...] --data DIR [--csv out.csv]
                              [--plot out.png] [--resolution-level 9] [--max-depth M] [--limit N]
                              [--baseline TRAIN_DIR]
 
@@ -23,7 +23,7 @@ import numpy as np
 
 from . import metrics
 from .dataset import SynthDataset
-from .errors import UniK3DError
+from model.errors import UniK3DError
 
 COLUMNS = ("model", "id", "group", "lens", "layout", "delta1_ssi", "F_A", "rho_A", "abs_rel", "rmse",
            "hfov_gt_deg", "hfov_pred_deg", "hfov_err_pct", "max_depth", "seconds")
@@ -257,20 +257,21 @@ def plot_curves(path: str | Path, curves: Mapping[str, Mapping[str, list[dict]]]
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", action="append", default=[],
                         help="checkpoint (repeat to compare several; 'default' = the bundled model)")
     parser.add_argument("--baseline", metavar="TRAIN_DIR",
                         help="add the constant baselines of this training set: 'constant' (mean camera and "
                              "mean distance, the same for every image) and 'per-group' (the same means per "
                              "metric group, told each image's group)")
-    parser.add_argument("--data", required=True, help="dataset folder (python -m unik3d_blender.synth)")
+    parser.add_argument("--data", required=True, help="dataset folder (python -m synth)")
     parser.add_argument("--csv", help="write per-sample metrics here")
     parser.add_argument("--plot", help="write the angular-error and F1 curves here (PNG)")
     parser.add_argument("--resolution-level", type=int, default=9)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--groups", help="only these generator groups, e.g. pinhole,fisheye")
-    parser.add_argument("--max-depth", type=float, help="metric depth cap in metres (default: 10 for rooms, 80 outdoors)")
+    parser.add_argument("--max-depth", type=float,
+                        help="metric depth cap in metres (default: 10 for rooms, 80 outdoors)")
     parser.add_argument("--limit", type=int, help="evaluate only the first N samples")
     parser.add_argument("--quiet", action="store_true", help="no per-sample progress lines")
     args = parser.parse_args(argv)
@@ -300,8 +301,9 @@ def main(argv: list[str] | None = None) -> int:
             name = Path(weights).name if weights != "default" else "default"
             if name in results:
                 name = f"{name}#{len(results) + 1}"
-            rows, curves = evaluate(lambda s: predictor.predict(s["image"], resolution_level=args.resolution_level),
-                                    samples(), name, args.max_depth, log)
+            def predict(sample, predictor=predictor):
+                return predictor.predict(sample["image"], resolution_level=args.resolution_level)
+            rows, curves = evaluate(predict, samples(), name, args.max_depth, log)
             results[name] = metrics.aggregate(rows)
             all_rows += rows
             all_curves[name] = curves

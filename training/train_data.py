@@ -5,7 +5,7 @@ A *sample* is a dict of numpy arrays at its own resolution:
     distance (H, W) float32 metres along the ray (NaN where unknown), mask (H, W) bool,
     name (str).
 Two folder layouts are read:
-- the synthetic generator's (`python -m unik3d_blender.synth`, docs/DATASET.md): `ID.png` +
+- the synthetic generator's (`python -m synth`, docs/DATASET.md): `ID.png` +
   `ID.npz` (rays, distance, depth, mask) + `ID.json`;
 - the fine-tuning layout of docs/FINETUNE.md: an image, a depth or distance map and a camera JSON
   (or a ray map) per sample.
@@ -28,8 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .errors import UniK3DError
-from .preprocess import IMAGENET_MEAN, IMAGENET_STD
+from model.errors import UniK3DError
+from model.preprocess import IMAGENET_MEAN, IMAGENET_STD
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".webp", ".bmp", ".exr")
 Sample = dict
@@ -38,7 +38,7 @@ Sample = dict
 # ------------------------------------------------------------------------------ reading
 
 def _load_rgb(path: Path) -> np.ndarray:
-    from .images import load_image
+    from model.images import load_image
     return load_image(str(path))
 
 
@@ -78,7 +78,7 @@ def check_sample(sample: Sample) -> Sample:
 
 
 def read_dataset_sample(folder: Path, stem: str) -> Sample:
-    """A sample of a synthetic set with its meta.json, through model.dataset (docs/DATASET.md)."""
+    """A sample of a synthetic set with its meta.json, through training.dataset (docs/DATASET.md)."""
     from .dataset import load_sample
     s = load_sample(folder, stem)
     return check_sample({"image": s["image"], "rays": s["rays"], "distance": s["distance"],
@@ -133,7 +133,7 @@ def _read_map(path: Path, scale: float) -> np.ndarray:
 
 def read_finetune_sample(folder: Path, stem: str) -> Sample:
     """One sample of the docs/FINETUNE.md layout."""
-    from .cameras import camera_from_json
+    from model.cameras import camera_from_json
     image_path = _find_image(folder, stem)
     if image_path is None:
         raise UniK3DError(f"{folder / stem}: no image ({'/'.join(IMAGE_SUFFIXES)})")
@@ -276,7 +276,7 @@ def _image_aspect(path: Path) -> float:
 
 
 def scan_folder(folder: str | Path, cache: bool = True, groups: Sequence[str] | None = None) -> SampleSet:
-    """All samples of a dataset folder: a synthetic set (meta.json, read with model.dataset,
+    """All samples of a dataset folder: a synthetic set (meta.json, read with training.dataset,
     optionally only some camera `groups`), bare ID.png + ID.npz pairs, or the fine-tuning
     layout. Nothing heavy is read here except image headers."""
     folder = Path(folder)
