@@ -1,4 +1,4 @@
-"""Speed of the add-on's own work, printed (no asserts; goals from issue 3).
+"""Speed of the add-on's own work, printed (no asserts).
 
 1. Building a 1000×1000 mesh plus a 1 M-point cloud from a prediction (goal ≤ 0.5 s).
 2. The overhead of the whole pipeline over model time for a 1 MP image (goal ≤ 10 %): wall time of
@@ -7,8 +7,7 @@
    just before (its "network" stage: preprocessing, network, upsampling), so that Blender work
    done while the network runs (prebuild.py) counts as overhead whenever it slows the network
    down (on a CPU-only machine it competes for the cores). Needs model/ and weights: --weights
-   W, else fixture weights made from ../shared/unik3d (skipped with a note when neither is
-   available).
+   W, else the fixture weights (tests/fixture_weights.py).
 
 Run: python bench/bench_build.py [--weights W | --arch vits|vitb|vitl] [--skip-pipeline] [--runs N]
 """
@@ -100,11 +99,7 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2, arch: str = "
     from unik3d_blender import worker_client
     tmp = Path(tempfile.mkdtemp(prefix="unik3d_bench_"))
     if weights is None:
-        made = fixture_weights(ROOT / "out" / "weights" / f"fixture_{arch}.safetensors", arch)
-        if made is None:
-            print("pipeline: skipped (no --weights and no ../shared/unik3d fixture generator)")
-            return
-        weights = str(made)
+        weights = str(fixture_weights(ROOT / "out" / "weights" / f"fixture_{arch}.safetensors", arch))
         print(f"pipeline: fixture weights {weights} (untrained; same compute as real {arch} weights)")
     photo = tmp / "photo_1mp.png"
     Image.open(ROOT / "samples" / "room.jpg").convert("RGB").resize((1155, 866), Image.BICUBIC).save(photo)
@@ -119,12 +114,12 @@ def bench_pipeline(weights: str | None, level: int, runs: int = 2, arch: str = "
         for run in range(runs):
             stamps: dict[str, float] = {}
 
-            def progress(stage: str, fraction: float) -> None:
+            def progress(stage: str, fraction: float, stamps: dict = stamps) -> None:
                 stamps.setdefault(f"{stage}:{fraction:g}", time.perf_counter())
 
             alone: dict[str, float] = {}
 
-            def on_event(msg: dict) -> None:
+            def on_event(msg: dict, alone: dict = alone) -> None:
                 if msg.get("event") == "progress":
                     alone.setdefault(f"{msg.get('stage')}:{msg.get('fraction', 0):g}", time.perf_counter())
 

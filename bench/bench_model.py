@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from fixture import SHARED, fixture_weights  # noqa: E402  (bench/fixture.py, beside this script)
+from fixture import fixture_weights  # noqa: E402  (bench/fixture.py, beside this script)
 
 
 def measure(weights: str, repeats: int, threads: int) -> dict:
@@ -50,7 +50,7 @@ def measure(weights: str, repeats: int, threads: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--weights", help="ViT-S checkpoint (default: the SPEC fixture weights)")
+    ap.add_argument("--weights", help="ViT-S checkpoint (default: the fixture weights, tests/fixture_weights.py)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -61,11 +61,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights
         if weights is None:
-            made = fixture_weights(Path(tmp) / "model.safetensors")
-            if made is None:
-                print(f"bench_model: no --weights and no fixture generator at {SHARED}", file=sys.stderr)
-                return 2
-            weights = str(made)
+            weights = str(fixture_weights(Path(tmp) / "model.safetensors"))
         res = subprocess.run([sys.executable, __file__, "--child", "--weights", weights,
                               "--repeats", str(args.repeats), "--threads", str(args.threads)],
                              check=True, capture_output=True, text=True)

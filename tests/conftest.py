@@ -1,15 +1,13 @@
-"""Shared pytest fixtures. Tests that need ../shared (the official reference) skip without it."""
+"""Shared pytest fixtures. The official reference data the parity tests need is in tests/data/official."""
 from __future__ import annotations
 
-import importlib.util
-import os
 import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("UNIK3D_SHARED", ROOT.parent / "shared" / "unik3d"))
+OFFICIAL = ROOT / "tests" / "data" / "official"
 
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -37,31 +35,22 @@ def run42():
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    if not (SHARED / "SPEC.md").exists():
-        pytest.skip(f"official reference not found at {SHARED}")
-    return SHARED
-
-
-def _fixture_module(shared: Path):
-    spec = importlib.util.spec_from_file_location("unik3d_fixture_weights", shared / "fixture_weights.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def official_dir() -> Path:
+    """tests/data/official: the official checkpoints' key manifests and one reference case."""
+    return OFFICIAL
 
 
 @pytest.fixture(scope="session")
-def fixture_checkpoint(shared_dir, tmp_path_factory):
-    """Factory: path of the deterministic fixture weights (SPEC) for 'vits'|'vitb'|'vitl', cached."""
+def fixture_checkpoint(tmp_path_factory):
+    """Factory: path of the deterministic fixture weights for 'vits'|'vitb'|'vitl', cached."""
+    pytest.importorskip("torch")
+    pytest.importorskip("safetensors")
+    from tests.fixture_weights import write_fixture
     made: dict[str, Path] = {}
 
     def make(arch: str = "vits") -> Path:
         if arch not in made:
-            from safetensors.torch import save_file
-            tensors = _fixture_module(shared_dir).make(str(shared_dir / f"keys_{arch}.json"))
-            path = tmp_path_factory.mktemp(f"fixture_{arch}") / "model.safetensors"
-            save_file(tensors, str(path))
-            made[arch] = path
+            made[arch] = write_fixture(arch, tmp_path_factory.mktemp(f"fixture_{arch}") / "model.safetensors")
         return made[arch]
 
     return make
@@ -73,3 +62,9 @@ def bpy_fresh():
     bpy = pytest.importorskip("bpy")
     bpy.ops.wm.read_homefile(use_empty=True)
     yield bpy
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Say how many tests skipped, also when none did (pytest's own line is silent about zero)."""
+    skipped = len(terminalreporter.stats.get("skipped", []))
+    terminalreporter.write_line(f"skipped: {skipped}" + (" (reasons above)" if skipped else ""))

@@ -7,13 +7,13 @@ Runs in a subprocess with `.venv42/bin/python` (bpy 4.2, made by `scripts/setup4
 """
 from __future__ import annotations
 
-import importlib.util
-import json
 import os
 import subprocess
 from pathlib import Path
 
 import pytest
+
+from tests.packaging import build_zip
 
 ROOT = Path(__file__).resolve().parents[1]
 PY42 = ROOT / ".venv42" / "bin" / "python"
@@ -159,21 +159,8 @@ print("RESULT " + json.dumps(r))
 '''
 
 
-def _extension_helpers():
-    spec = importlib.util.spec_from_file_location("unik3d_test_extension", ROOT / "tests" / "test_extension.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_zip_validates_and_installs_in_blender_42(tmp_path: Path, run42) -> None:
-    helpers = _extension_helpers()
-    src = helpers._clean_copy(tmp_path / "src")
-    out = tmp_path / "dist"
-    out.mkdir()
-    built = helpers._ext("build", "--source-dir", str(src), "--output-dir", str(out), cwd=tmp_path)
-    assert built.returncode == 0, built.stdout + built.stderr
-    zip_path = next(out.glob("*.zip"))
+    zip_path = build_zip(tmp_path)
     ext42 = next((ROOT / ".venv42" / "lib").glob("python3*/site-packages/bpy/4.2/scripts/addons_core/"
                                                   "bl_pkg/cli/blender_ext.py"))
     check = subprocess.run([str(PY42), str(ext42), "validate", str(zip_path)], capture_output=True,

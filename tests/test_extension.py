@@ -3,10 +3,8 @@ repository, validates it, and bpy 5.0 installs, enables, disables and uninstalls
 BLENDER_USER_RESOURCES (set in a subprocess, because bpy reads it when it is imported)."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-import shutil
 import subprocess
 import sys
 import zipfile
@@ -14,70 +12,51 @@ from pathlib import Path
 
 import pytest
 
+from tests.packaging import build_zip, run_blender_ext
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _blender_ext() -> Path:
-    spec = importlib.util.find_spec("bpy")
-    if spec is None or not spec.origin:
-        pytest.skip("bpy is not installed")
-    found = sorted(Path(spec.origin).parent.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
-    if not found:
-        pytest.skip("blender_ext.py not found next to bpy")
-    return found[-1]
-
-
-def _clean_copy(dest: Path) -> Path:
-    """The tracked files only (what a fresh clone holds), so untracked junk can't leak in."""
-    if shutil.which("git") is None or not (ROOT / ".git").exists():
-        pytest.skip("needs a git checkout to know which files are tracked")
-    listed = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
-    for rel in filter(None, listed.decode().split("\0")):
-        src = ROOT / rel
-        if src.is_file():  # tracked but deleted in the working tree: a clone wouldn't have it either
-            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dest / rel)
-    return dest
-
-
-def _ext(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(_blender_ext()), *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")
 def built_zip(tmp_path_factory) -> Path:
-    work = tmp_path_factory.mktemp("ext")
-    src = _clean_copy(work / "src")
-    out = work / "dist"
-    out.mkdir()
-    res = _ext("build", "--source-dir", str(src), "--output-dir", str(out), cwd=work)
-    assert res.returncode == 0, res.stdout + res.stderr
-    zips = list(out.glob("*.zip"))
-    assert len(zips) == 1, res.stdout
-    return zips[0]
+    return build_zip(tmp_path_factory.mktemp("ext"))
 
 
 def test_source_manifest_validates() -> None:
-    res = _ext("validate", str(ROOT), cwd=ROOT)
+    res = run_blender_ext("validate", str(ROOT), cwd=ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
 
 
 def test_zip_validates(built_zip: Path) -> None:
-    res = _ext("validate", str(built_zip), cwd=built_zip.parent)
+    res = run_blender_ext("validate", str(built_zip), cwd=built_zip.parent)
     assert res.returncode == 0, res.stdout + res.stderr
     assert built_zip.name == "unik3d-0.1.0.zip" or built_zip.name.startswith("unik3d-")
 
 
-def test_zip_holds_the_addon_and_model_but_no_dev_files(built_zip: Path) -> None:
+# What an artist installs: the extension shell, the add-on and the inference package. The
+# whitelist in blender_manifest.toml must give exactly these top-level entries.
+SHIPPED_TOP_LEVEL = {"__init__.py", "blender_manifest.toml", "LICENSE", "README.md", "unik3d_blender", "model"}
+# Modules that only develop, train, evaluate or test the model; none of them may ship.
+DEV_MODULES = {"train", "train_data", "losses", "ema", "finetune", "evaluate", "metrics", "dataset",
+               "fixture_weights", "ray_render", "frame_runner", "conftest"}
+
+
+def test_zip_ships_exactly_the_runtime(built_zip: Path) -> None:
     names = zipfile.ZipFile(built_zip).namelist()
+    print(f"\n{built_zip.name}: {built_zip.stat().st_size / 1e6:.1f} MB, {len(names)} files")
     for required in ("blender_manifest.toml", "__init__.py", "unik3d_blender/__init__.py",
-                     "unik3d_blender/ui/__init__.py", "model/__init__.py"):
+                     "unik3d_blender/ui/__init__.py", "model/__init__.py", "model/worker.py",
+                     "model/weights_demo/model.safetensors", "unik3d_blender/ray_map_camera.osl"):
         assert required in names, f"{required} missing from the zip"
-    top = {n.split("/", 1)[0] for n in names}
-    for excluded in ("tests", "bench", "scripts", "docs", ".ci", ".git", ".gitignore", "out", ".venv"):
-        assert excluded not in top, f"{excluded} leaked into the zip"
+    assert {n.split("/", 1)[0] for n in names} == SHIPPED_TOP_LEVEL
+    stems = {Path(n).stem for n in names if n.endswith(".py")}
+    assert not stems & DEV_MODULES, f"development modules shipped: {sorted(stems & DEV_MODULES)}"
+    assert not [n for n in names if "/synth/" in n or n.startswith(("synth/", "training/", "tests/"))]
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
+    # Test helpers live under tests/: the shipped modules no longer define them.
+    zf = zipfile.ZipFile(built_zip)
+    assert b"def render_rays" not in zf.read("unik3d_blender/lens.py")
+    assert b"def threaded_runner" not in zf.read("unik3d_blender/video/shot.py")
 
 
 _LIFECYCLE = r'''

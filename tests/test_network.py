@@ -1,4 +1,4 @@
-"""Network layout, preprocessing arithmetic (hand-computed, SPEC §4.1) and the conditioning paths."""
+"""Network layout, preprocessing arithmetic (hand-computed) and the conditioning paths."""
 from __future__ import annotations
 
 import json
@@ -17,8 +17,8 @@ from model.network import expected_shapes  # noqa: E402
 
 # -- state dict ----------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["vits", "vitb", "vitl"])
-def test_state_dict_matches_official_manifest(shared_dir, name):
-    manifest = json.loads((shared_dir / f"keys_{name}.json").read_text())
+def test_state_dict_matches_official_manifest(official_dir, name):
+    manifest = json.loads((official_dir / f"keys_{name}.json").read_text())
     shapes = expected_shapes(ARCHS[name])
     assert list(shapes) == list(manifest)                      # same names, same order
     assert shapes == {k: tuple(v) for k, v in manifest.items()}

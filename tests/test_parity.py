@@ -1,7 +1,8 @@
-"""Parity with the official UniK3D on CPU fp32 (shared/unik3d/reference/case_v_ref.npz).
+"""Parity with the official UniK3D on CPU fp32 (tests/data/official/case_v_compact.npz).
 
-The final outputs are held to the README tolerances; the intermediates are checked one by one so
-that a regression names the layer that broke. Skips when ../shared is absent.
+The final outputs are held to the README tolerances; the intermediates, of which the reference
+keeps a fixed sample of values and the peak, are checked one by one so that a regression names
+the layer that broke.
 """
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ from model.predictor import from_state_dict  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def ref(shared_dir):
-    return dict(np.load(shared_dir / "reference" / "case_v_ref.npz"))
+def ref(official_dir):
+    return dict(np.load(official_dir / "case_v_compact.npz"))
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,7 @@ def predictor(fixture_checkpoint):
 def net_out(predictor, ref):
     """The network on the reference's own network input, with every intermediate."""
     with torch.inference_mode():
-        out = predictor.net.forward_net(torch.from_numpy(ref["net_input"]), intermediates=True)
+        out = predictor.net.forward_net(_net_input(ref), intermediates=True)
     return {k: v.numpy() for k, v in out.items()}
 
 
@@ -41,9 +42,24 @@ def final(predictor, ref):
     return predictor.predict(ref["input_image"], resolution_level=int(ref["resolution_level"]))
 
 
+def _net_input(ref: dict) -> torch.Tensor:
+    """The network input made by our preprocessing (checked against the reference's below)."""
+    h0, w0 = ref["input_image"].shape[:2]
+    plan = preprocess.make_plan(h0, w0, int(ref["resolution_level"]))
+    return preprocess.prepare_image(torch.from_numpy(ref["input_image"]).permute(2, 0, 1)[None], plan)
+
+
 def rel_to_peak(a: np.ndarray, b: np.ndarray) -> float:
     """Largest error relative to the largest reference magnitude (robust to near-zero entries)."""
     return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+def sampled(ref: dict, key: str, ours: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(our values, the reference's, the reference peak) at the values the reference kept."""
+    if key in ref:
+        return ours, ref[key], float(np.abs(ref[key]).max())
+    assert ours.shape == tuple(ref[f"{key}.shape"]), f"{key}: shape {ours.shape}"
+    return ours.reshape(-1)[ref[f"{key}.index"]], ref[f"{key}.values"], float(ref[f"{key}.peak"])
 
 
 # (our key, reference key, max error relative to the reference peak)
@@ -67,8 +83,9 @@ INTERMEDIATES = [
 
 @pytest.mark.parametrize("ours,theirs,tol", INTERMEDIATES, ids=[t[0] for t in INTERMEDIATES])
 def test_intermediate(net_out, ref, ours, theirs, tol):
-    assert net_out[ours].shape == ref[theirs].shape
-    err = rel_to_peak(net_out[ours], ref[theirs])
+    mine, official, peak = sampled(ref, theirs, net_out[ours])
+    assert mine.shape == official.shape
+    err = float(np.abs(mine - official).max() / peak)
     assert err < tol, f"{ours}: error {err:.2e} of the peak (tolerance {tol:.0e})"
 
 
@@ -80,8 +97,8 @@ def test_preprocessing_matches_reference(ref):
     assert plan.net_hw == tuple(int(p) for p in ref["net_hw"])
     assert plan.pixel_bounds == tuple(float(p) for p in ref["pixel_bounds"])
     assert plan.resize_factor == pytest.approx(float(ref["resize_factor"]), rel=1e-12)
-    x = preprocess.prepare_image(torch.from_numpy(ref["input_image"]).permute(2, 0, 1)[None], plan)
-    np.testing.assert_allclose(x.numpy(), ref["net_input"], rtol=0, atol=1e-5)
+    mine, official, _ = sampled(ref, "net_input", _net_input(ref).numpy())
+    np.testing.assert_allclose(mine, official, rtol=0, atol=1e-5)
 
 
 def _hwc(a: np.ndarray) -> np.ndarray:

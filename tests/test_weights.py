@@ -16,19 +16,19 @@ from model.errors import UniK3DError
 from model.weights import load_checkpoint, write_checkpoint
 
 
-def _manifest(shared: Path, arch: str) -> dict[str, list[int]]:
-    return json.loads((shared / f"keys_{arch}.json").read_text())
+def _manifest(official: Path, arch: str) -> dict[str, list[int]]:
+    return json.loads((official / f"keys_{arch}.json").read_text())
 
 
 @pytest.fixture(autouse=True)
-def manifest_shapes(shared_dir, monkeypatch):
+def manifest_shapes(official_dir, monkeypatch):
     """Validate against the official manifests when the network module has not landed yet."""
     try:
         from model.network import expected_shapes  # noqa: F401
     except ImportError:
         monkeypatch.setattr(weights, "expected_shapes",
-                            lambda arch: {k: tuple(v) for k, v in _manifest(shared_dir, arch.name).items()})
-    return lambda arch: _manifest(shared_dir, arch)
+                            lambda arch: {k: tuple(v) for k, v in _manifest(official_dir, arch.name).items()})
+    return lambda arch: _manifest(official_dir, arch)
 
 
 def write_sparse(path: Path, shapes: dict[str, list[int]], dtypes: dict[str, str] | None = None) -> Path:
@@ -59,10 +59,10 @@ def refused(weights_arg, *, match: str, **kw) -> str:
     return msg
 
 
-def test_fixture_checkpoint_loads_with_values(fixture_checkpoint, shared_dir):
+def test_fixture_checkpoint_loads_with_values(fixture_checkpoint, official_dir):
     path = fixture_checkpoint("vits")
     ckpt = load_checkpoint(path)
-    manifest = _manifest(shared_dir, "vits")
+    manifest = _manifest(official_dir, "vits")
     assert ckpt.arch == ARCHS["vits"] and not ckpt.demo
     assert ckpt.source == str(path.resolve())
     assert list(ckpt.state_dict) == list(manifest) or set(ckpt.state_dict) == set(manifest)
