@@ -1,8 +1,9 @@
 """`python -m model --weights W --image I --out O.npz [--ply O.ply] ...`: one image → one .npz.
 
-Exit 0 on success. On bad input: one line `error: ...` on stderr, exit 1, and no output file
-(results are written to a temporary file beside the target and renamed at the end). Usage
-errors exit 2. Set UNIK3D_DEBUG=1 to get a traceback for an unexpected failure.
+Exit status, as for every command line of this project: 0 success; 2 bad input or usage (one
+line `error: ...` on stderr, and no output file: results are written to a temporary file beside
+the target and renamed at the end); 130 interrupted; 1 an unexpected failure (a bug or the
+environment; UNIK3D_DEBUG=1 shows its traceback).
 """
 from __future__ import annotations
 
@@ -70,19 +71,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         run(args)
     except UniK3DError as exc:
         sys.stderr.write(f"error: {_one_line(exc)}\n")
-        return 1
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write("error: interrupted\n")
         return 130
     except MemoryError:
         sys.stderr.write("error: out of memory (try a lower --resolution-level)\n")
-        return 1
+        return 2
     except Exception as exc:  # a bug or an environment failure: still one line unless debugging
         if os.environ.get("UNIK3D_DEBUG"):
             raise
         sys.stderr.write(f"error: unexpected {type(exc).__name__}: {_one_line(exc)} "
                          "(set UNIK3D_DEBUG=1 for a traceback)\n")
-        return 3
+        return 1
     return 0
 
 

@@ -1,5 +1,4 @@
-"""Angular (camera) module: 4 cls tokens -> domain (FoV, centre) + SH coefficients -> ray field
-(SPEC §4.4)."""
+"""Angular (camera) module: 4 cls tokens -> domain (FoV, centre) + SH coefficients -> ray field."""
 from __future__ import annotations
 
 import math
@@ -56,7 +55,7 @@ def domain(raw: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
 def ray_field(K: torch.Tensor, sh: torch.Tensor, height: int, width: int,
               rows_per_chunk: int = 32) -> torch.Tensor:
-    """Predicted unit rays (B, 3, H, W): the SH field evaluated on the FoV grid (SPEC §4.4.6-8).
+    """Predicted unit rays (B, 3, H, W): the SH field evaluated on the FoV grid.
 
     Evaluated in bands of rows so the ~40 elementwise temporaries stay in cache; the values are
     those of the whole-grid formula (every step is per pixel)."""

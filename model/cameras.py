@@ -1,10 +1,10 @@
-"""The official UniK3D camera models (SPEC §5), re-implemented in torch.
+"""The official UniK3D camera models, re-implemented in torch.
 
 Each camera holds a 1-D float32 `params` tensor in the official layout and offers `project`,
 `unproject`, `get_rays`, `crop`, `resize` and JSON in/out. The formulas follow the official
 `unik3d/utils/camera.py` exactly (tangential and thin-prism terms computed on the radially
 distorted point, the same Newton / trust-region iteration counts, thresholds and clamps), so the
-rays that condition the network match the official ones. Two deliberate differences:
+rays that condition the network match the official ones. Three deliberate differences:
 
 * `crop` and `resize` return a new camera; the official ones mutate the caller's camera (and
   `infer` therefore changes the user's camera in place).
@@ -263,7 +263,7 @@ class Spherical(Camera):
         u, v = uv.to(torch.float32).unbind(-1)
         lon = (u - (w - 1) / 2) / (w - 1) * hfov
         lat = (v - (h - 1) / 2) / (h - 1) * vfov
-        # y = +sin(lat) here (the angular module's own grid uses -sin; SPEC §5).
+        # y = +sin(lat) here (the angular module's own grid uses -sin).
         rays = torch.stack([torch.cos(lat) * torch.sin(lon), torch.sin(lat),
                             torch.cos(lat) * torch.cos(lon)], dim=-1)
         return rays / torch.linalg.vector_norm(rays, dim=-1, keepdim=True).clip(min=1e-5)

@@ -1,6 +1,6 @@
 """Architecture description of a UniK3D network, from a config.json or from tensor shapes.
 
-The official checkpoints come in three sizes (SPEC §2.1). Everything the forward pass needs that
+The official checkpoints come in three sizes. Everything the forward pass needs that
 the state dict does not pin down (output taps, heads, shape constraints) lives here, so the
 network modules take one `Arch` and nothing else.
 """

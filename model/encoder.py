@@ -1,4 +1,4 @@
-"""DINOv2 ViT encoder as UniK3D uses it (SPEC §4.2).
+"""DINOv2 ViT encoder as UniK3D uses it.
 
 Differences from Meta's DINOv2 that matter numerically: LayerNorm eps 1e-5, the positional
 embedding is bicubically resized to an explicit (h, w) size (no offset, no antialias), and the
@@ -75,7 +75,7 @@ class Encoder(nn.Module):
         self.use_norm = arch.use_norm
         self.cls_token = nn.Parameter(torch.zeros(1, 1, c))
         self.pos_embed = nn.Parameter(torch.zeros(1, arch.pos_grid ** 2 + 1, c))
-        # Unused at inference (no registers, no masking) but part of the checkpoints (SPEC §7.4).
+        # Unused at inference (no registers, no masking) but part of the checkpoints.
         self.register_tokens = nn.Parameter(torch.zeros(1, 1, c))
         self.mask_token = nn.Parameter(torch.zeros(1, c))
         self.patch_embed = PatchEmbed(p, c)

@@ -1,4 +1,4 @@
-"""Building blocks shared by the decoder modules (SPEC §4.4, §4.6).
+"""Building blocks shared by the decoder modules.
 
 Attribute names are those of the official state dict, so `load_state_dict(strict=True)` works.
 """
@@ -41,7 +41,7 @@ def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
 
 class AttentionBlock(nn.Module):
     """Decoder attention block: separate LayerNorms for the query and context paths, bias-free
-    q / kv / out projections, kv channels laid out [all k heads | all v heads] (SPEC §4.4.3),
+    q / kv / out projections, kv channels laid out [all k heads | all v heads],
     an optional positional term added to q only, then an MLP branch. With `layer_scale=False`
     (the radial prompt blocks) the residual branches are not scaled."""
 
@@ -96,7 +96,7 @@ class AttentionLayer(nn.Module):
 
 
 class ResidualConvUnit(nn.Module):
-    """z + gamma * conv2(lrelu(conv1(lrelu(z)))), 3x3 zero-padded convs (SPEC §4.6.3)."""
+    """z + gamma * conv2(lrelu(conv1(lrelu(z)))), 3x3 zero-padded convs."""
 
     def __init__(self, dim: int, kernel_size: int = 3) -> None:
         super().__init__()

@@ -1,4 +1,4 @@
-"""The UniK3D network: DINOv2 encoder + angular and radial decoder modules (SPEC §3, §4.2-4.7).
+"""The UniK3D network: DINOv2 encoder + angular and radial decoder modules.
 
 `UniK3D(arch).state_dict()` has exactly the names and shapes of the official checkpoints
 (`keys_vit{s,b,l}.json`), so they load with `strict=True`.
@@ -40,7 +40,7 @@ class Decoder(nn.Module):
 
 
 def _no_autocast(x: torch.Tensor):
-    """Turns CUDA autocast off: the official SH ray field runs in fp32 (SPEC §4.8)."""
+    """Turns CUDA autocast off: the official SH ray field runs in fp32."""
     return torch.autocast(device_type="cuda", enabled=False) if x.device.type == "cuda" else nullcontext()
 
 
@@ -56,7 +56,7 @@ class UniK3D(nn.Module):
         """Network-resolution outputs for a normalised, padded, resized image x (B, 3, H, W).
 
         `rays` (B, 3, H, W): known camera rays; they replace the predicted rays for both the
-        conditioning and the output (SPEC §4.4.9). Returns rays, distance, confidence, points,
+        conditioning and the output. Returns rays, distance, confidence, points,
         depth (B, c, H, W), intrinsics (B, 4), sh_coeffs (B, 15, 3), lowres_features
         (B, D, h, w), and with `intermediates` the taps named as in the reference npz.
         """

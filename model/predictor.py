@@ -1,5 +1,5 @@
 """`load(...)` -> `Predictor`; `Predictor.predict(image, camera, rays, resolution_level)` runs the
-official `infer` pipeline (SPEC §4.1, §4.7) and returns numpy arrays at the input size."""
+official `infer` pipeline and returns numpy arrays at the input size."""
 from __future__ import annotations
 
 import copy

@@ -1,4 +1,4 @@
-"""Pre- and post-processing around the network, exactly as the official `infer` (SPEC §4.1, §4.7).
+"""Pre- and post-processing around the network, exactly as the official `infer`.
 
 The arithmetic (padding to the aspect-ratio bounds, the resize factor, the 14-multiple rounding)
 is plain Python on ints/floats, so it can be tested against hand-computed numbers.
@@ -111,7 +111,7 @@ def prepare_rays(rays: torch.Tensor, plan: Plan) -> torch.Tensor:
 
 
 def postprocess(out: dict[str, torch.Tensor], plan: Plan) -> dict[str, torch.Tensor]:
-    """Network-resolution points / rays / confidence -> input size (SPEC §4.7).
+    """Network-resolution points / rays / confidence -> input size.
 
     Each is bilinearly resized to the padded size and cropped; distance and depth come from the
     resized points, the resized rays are renormalised."""

@@ -1,5 +1,4 @@
-"""Radial module: camera-prompted features -> upsampled latents -> log distance / log confidence
-(SPEC §4.5, §4.6)."""
+"""Radial module: camera-prompted features -> upsampled latents -> log distance / log confidence."""
 from __future__ import annotations
 
 import math
@@ -12,7 +11,7 @@ from .layers import AttentionLayer, ResUpsampleBil
 
 
 def embed_rays(rays: torch.Tensor, h: int, w: int, dim: int) -> torch.Tensor:
-    """(B, 3, H, W) rays -> (B, h*w, dim) sine Fourier features of (polar, azimuth) (SPEC §4.5)."""
+    """(B, 3, H, W) rays -> (B, h*w, dim) sine Fourier features of (polar, azimuth)."""
     b, _, H, W = rays.shape
     if (H, W) != (h, w):
         rays = F.interpolate(rays, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
@@ -97,7 +96,7 @@ def _up(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
 
 def _head(hi: torch.Tensor, mlp: nn.Module, lr: nn.Conv2d, hr: nn.Sequential, H: int, W: int) -> torch.Tensor:
     """LN + Linear per pixel, 3x3 reflect conv, align_corners=True resize to (H, W), then the
-    full-resolution 3x3 reflect conv -> LeakyReLU -> 1x1 conv, in bands of rows (SPEC §4.6.4)."""
+    full-resolution 3x3 reflect conv -> LeakyReLU -> 1x1 conv, in bands of rows."""
     x = _up(lr(mlp(hi).permute(0, 3, 1, 2)), H, W)
     return _banded_hr(x, hr)
 

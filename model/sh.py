@@ -1,4 +1,4 @@
-"""Real spherical harmonics of degree 1..3 on unit vectors (SPEC §4.4.7).
+"""Real spherical harmonics of degree 1..3 on unit vectors.
 
 Condon-Shortley phase, index n(n+1)+m, the constant Y0 dropped. The terms are written exactly as
 the official code evaluates them (fp32, term by term) so the ray field matches bit-closely.

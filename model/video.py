@@ -339,7 +339,7 @@ def estimate_lens(predictor, source: Source, frames: Sequence[int], resolution_l
                 return {"rays": data["rays"], "intrinsics": data["intrinsics"],
                         "report": json.loads(str(data["report"]))}
     rays, intr = [], []
-    for k, (n, image, _) in enumerate(iter_frames(source, frames)):
+    for k, (_, image, _) in enumerate(iter_frames(source, frames)):
         out = predictor.predict(image, resolution_level=resolution_level)
         rays.append(np.asarray(out["rays"], np.float32))
         intr.append(np.asarray(out["intrinsics"], np.float64))

@@ -26,7 +26,7 @@ from typing import Callable, Mapping, Sequence
 
 import torch
 
-from .config import ARCHS, Arch, arch_from_config, arch_from_shapes
+from .config import Arch, arch_from_config, arch_from_shapes
 from .errors import UniK3DError
 
 Progress = Callable[[str, float], None]

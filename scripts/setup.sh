@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Create .venv with everything this project needs (idempotent). torch is installed first and
-# pinned, so that no other package can make pip resolve a multi-GB CUDA build.
+# Create .venv with everything this project needs (idempotent): the worker's pinned set
+# (unik3d_blender/runtime/requirements.txt, the same list the add-on's managed runtime installs)
+# plus the development tools. torch is pinned there, so pip never resolves a multi-GB CUDA build.
+# A failed install stops here with pip's own error on the terminal.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -9,7 +11,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 VPY=.venv/bin/python
-$VPY -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-$VPY -m pip install -q --disable-pip-version-check torch==2.13.0 2>&1 | grep -v "^WARNING: Location" || true
-$VPY -m pip install -q --disable-pip-version-check -r scripts/requirements.txt 2>&1 | grep -v "^WARNING: Location" || true
+PIP=("$VPY" -m pip install -q --disable-pip-version-check)
+"${PIP[@]}" --upgrade pip
+"${PIP[@]}" -r unik3d_blender/runtime/requirements.txt -r scripts/requirements-dev.txt
 $VPY -c "import torch, bpy, numpy, PIL, safetensors; print('setup ok: torch', torch.__version__, '| bpy', bpy.app.version_string)"

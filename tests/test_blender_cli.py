@@ -56,7 +56,7 @@ def small_photo(tmp_path) -> Path:
 
 def _assert_refused(proc, out_dir: Path, before: set, what: str) -> None:
     lines = error_lines(proc)
-    assert proc.returncode != 0, what
+    assert proc.returncode == 2, (what, proc.returncode)   # bad input: 2, like every CLI here
     assert len(lines) == 1, f"{what}: {proc.stderr!r}"
     assert lines[0].startswith("error: ") and "Traceback" not in proc.stderr
     assert set(os.listdir(out_dir)) == before, f"{what}: left files behind"

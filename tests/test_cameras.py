@@ -5,11 +5,12 @@ import json
 import math
 
 import pytest
-import torch
 
-from model.cameras import (EUCM, MEI, OPENCV, Fisheye624, Pinhole, Spherical, camera_from_json,
+torch = pytest.importorskip("torch", reason="torch is not installed here (scripts/setup.sh installs it)")
+
+from model.cameras import (EUCM, MEI, OPENCV, Fisheye624, Pinhole, Spherical, camera_from_json,  # noqa: E402
                            load_camera_json, pixel_grid)
-from model.errors import UniK3DError
+from model.errors import UniK3DError  # noqa: E402
 
 H, W = 120, 160
 

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 
-from model.errors import UniK3DError
-from model.images import MAX_PIXELS, load_image
+Image = pytest.importorskip("PIL.Image", reason="Pillow is not installed here (scripts/setup.sh installs it)")
+
+from model.errors import UniK3DError  # noqa: E402
+from model.images import MAX_PIXELS, load_image  # noqa: E402
 
 
 def png(path: Path, arr: np.ndarray, bit_depth: int = 16, size: tuple[int, int] | None = None) -> Path:

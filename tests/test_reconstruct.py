@@ -5,7 +5,6 @@ cameras, blocking and non-blocking."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -324,7 +323,7 @@ def test_prediction_npz_round_trip_and_bad_files(tmp_path):
 
 
 def test_saved_file_keeps_the_packed_photo(bpy_fresh, tmp_path):
-    made = reconstruct.build_from_prediction(small_prediction(), "room", fit=FixedFit())
+    reconstruct.build_from_prediction(small_prediction(), "room", fit=FixedFit())
     path = str(tmp_path / "r.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
     bpy.ops.wm.read_homefile(use_empty=True)

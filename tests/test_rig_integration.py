@@ -1,4 +1,4 @@
-"""The camera rig of issue 4 as users reach it: `build_from_prediction` / `reconstruct_image` pick
+"""The camera rig as users reach it: `build_from_prediction` / `reconstruct_image` pick
 the exact OSL rig when no parametric Blender camera reproduces the predicted rays, the ray fan
 shows the predicted rays in world space, the operators switch and export the camera, and a saved
 file finds its packed ray map again when opened."""
@@ -12,7 +12,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from unik3d_blender import compat, reconstruct, rig  # noqa: E402
+from unik3d_blender import compat, reconstruct, rig, validate  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402
 from unik3d_blender.lens import camera_rays  # noqa: E402
 from unik3d_blender.prediction import Prediction  # noqa: E402
@@ -134,9 +134,9 @@ def test_bad_exact_rig_is_one_line_and_leaves_the_scene_untouched(bpy_fresh, tmp
 
 def test_rays_is_an_output_but_not_a_default():
     assert "rays" not in reconstruct.OUTPUTS
-    assert reconstruct.check_outputs("camera,rays") == ("camera", "rays")
+    assert validate.check_outputs("camera,rays") == ("camera", "rays")
     with pytest.raises(AddonError, match="rays"):
-        reconstruct.check_outputs("ray")
+        validate.check_outputs("ray")
 
 
 # -- ray fan -----------------------------------------------------------------------------------------
@@ -327,7 +327,7 @@ def test_reconstruct_operator_passes_exact_rig_and_ray_fan(addon, tmp_path, monk
 
 
 # -- the CLI (real worker, fixture weights) ---------------------------------------------------------
-def _run_cli(*args) -> "subprocess.CompletedProcess":
+def _run_cli(*args):
     import subprocess
     import sys
     from pathlib import Path

@@ -12,12 +12,13 @@ import importlib
 # cheap and a headless script only pays for what it uses.
 _PUBLIC = {
     "reconstruct_image": "reconstruct",
-    "build_from_prediction": "reconstruct",
+    "build_from_prediction": "build",
+    "ReconstructOptions": "options",
     "Prediction": "prediction",
     "fit_camera": "camera_fit",
     "CameraFit": "camera_fit",
     "camera_rays": "lens",
-    "ReconstructJob": "reconstruct",
+    "ReconstructJob": "job",
     # A built UniK3D camera: exact OSL rig ⇄ parametric fit, and the official camera JSON.
     "set_exact_rig": "rig",
     "write_camera_json": "rig",

@@ -2,10 +2,11 @@
 mesh and point cloud (plus optional PLY, glTF and a Cycles preview).
 
 Runs with the bpy module; inference happens in the worker (`model/`), started from --python
-(default: this interpreter). Progress goes to stderr. Any bad input gives one line on stderr
-(`error: ...`), exit code 2 and no output file: everything is written to temporary names and
-renamed only once all of it succeeded. A video file, or --frames, goes to the video command.
-Set UNIK3D_DEBUG=1 for a traceback on an unexpected failure.
+(default: this interpreter). Progress goes to stderr. Exit status, as for every command line of
+this project: 0 success; 2 bad input or usage (one line `error: ...` on stderr and no output
+file: everything is written to temporary names and renamed only once all of it succeeded); 130
+interrupted; 1 an unexpected failure (UNIK3D_DEBUG=1 shows its traceback). A video input,
+wherever it stands among the options, or --frames, goes to the video command.
 """
 from __future__ import annotations
 
@@ -23,6 +24,17 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line instead of argparse's usage block
         sys.stderr.write(f"error: {message} (see python -m unik3d_blender --help)\n")
         raise SystemExit(2)
+
+
+def _number(text: str) -> int | float | str:
+    """A number as typed; the options' own checks then say what is wrong with it (one message
+    for the command line and the Python API alike)."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,10 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--python", default=None, help="interpreter with torch for the worker (default: this one)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps")
     p.add_argument("--allow-network", action="store_true", help="allow downloading hub weights")
-    p.add_argument("--mesh-step", type=int, default=None, help="mesh vertex every N pixels (default: ≤ ~1 M vertices)")
-    p.add_argument("--points-step", type=int, default=None,
+    p.add_argument("--mesh-step", type=_number, default=None,
+                   help="mesh vertex every N pixels (default: ≤ ~1 M vertices)")
+    p.add_argument("--points-step", type=_number, default=None,
                    help="one point every N pixels (default: 1 up to ~2 M points)")
-    p.add_argument("--max-stretch", type=float, default=None, help="depth-jump threshold (default 10)")
+    p.add_argument("--max-stretch", type=_number, default=None, help="depth-jump threshold (default 10)")
     p.add_argument("--ply", default=None, help="also write a PLY (points if made, else the mesh; world frame)")
     p.add_argument("--glb", default=None, help="also write a binary glTF (camera-local, Y up)")
     p.add_argument("--preview", default=None, help="also render a small Cycles preview PNG through the camera")
@@ -58,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _is_video_call(argv: Sequence[str]) -> bool:
     # The video CLI owns its own rules (movie extensions, --frames, --combine); its module is light.
     from .video_cli import wants_video
-    return wants_video(list(argv))
+    return wants_video(list(argv), build_parser())
 
 
 def _check_target(path: str, what: str, ext: str | None = None) -> str:
@@ -117,16 +130,18 @@ class _Progress:
 
 
 def run(args: argparse.Namespace) -> dict[str, str]:
+    from . import validate
     from .errors import AddonError
-    from . import reconstruct
+    from .options import ReconstructOptions
     # Every cheap check before bpy, the worker or the scene.
-    image = reconstruct.check_image_path(args.image)
-    outputs = reconstruct.check_outputs(args.outputs)
-    level = reconstruct.check_resolution_level(args.resolution_level)
-    camera = reconstruct.load_camera_json(args.camera) if args.camera else None
-    from .rig import check_exact_rig
-    exact_rig = check_exact_rig(args.exact_rig)
-    weights = reconstruct.check_weights(args.weights)
+    image = validate.check_image_path(args.image)
+    camera = validate.load_camera_json(args.camera) if args.camera else None
+    options = ReconstructOptions(
+        weights=args.weights, resolution_level=args.resolution_level, outputs=args.outputs,
+        python=args.python, device=args.device, allow_network=args.allow_network,
+        mesh_step=args.mesh_step, points_step=args.points_step, max_stretch=args.max_stretch,
+        exact_rig=args.exact_rig)
+    outputs = options.outputs
     targets = {"blend": _check_target(args.output, "output", ".blend")}
     for key, ext in (("ply", ".ply"), ("glb", ".glb"), ("preview", ".png"), ("prediction", ".npz"),
                      ("camera_json", ".json")):
@@ -134,12 +149,6 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             targets[key] = _check_target(getattr(args, key), f"{key} output", ext)
     if args.ply and not {"mesh", "points"} & set(outputs):
         raise AddonError("--ply needs the mesh or points output")
-    if args.mesh_step is not None and args.mesh_step < 1:
-        raise AddonError(f"--mesh-step must be 1 or more, got {args.mesh_step}")
-    if args.points_step is not None and args.points_step < 1:
-        raise AddonError(f"--points-step must be 1 or more, got {args.points_step}")
-    if args.max_stretch is not None and not args.max_stretch > 0:
-        raise AddonError(f"--max-stretch must be positive, got {args.max_stretch}")
     if args.preview and "camera" not in outputs:
         raise AddonError("--preview needs the camera output (add camera to --outputs)")
     if args.camera_json and "camera" not in outputs:
@@ -151,10 +160,10 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     progress = _Progress(args.quiet)
 
     import bpy
-    from . import export, preview, worker_client
+    from . import export, preview, reconstruct, worker_client
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    python = args.python or worker_client.default_python()
+    python = options.python or worker_client.default_python()
     tmp = {key: f"{path}.part{os.getpid()}{os.path.splitext(path)[1]}" for key, path in targets.items()}
     # The exact rig's ray map: a folder of this run's own (no clash with another run's map of the
     # same name), packed into the .blend; opening the file writes it next to the .blend again
@@ -162,11 +171,9 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     ray_map_dir = tempfile.mkdtemp(prefix="unik3d_rays_")
     try:
         made = reconstruct.reconstruct_image(
-            image, weights=weights, camera=camera, resolution_level=level, outputs=outputs,
-            python=python, device=args.device, allow_network=args.allow_network,
-            mesh_step=args.mesh_step, points_step=args.points_step, max_stretch=args.max_stretch,
-            scene=scene, progress=progress, keep_prediction=tmp.get("prediction"),
-            exact_rig=exact_rig, ray_map_dir=ray_map_dir)
+            image, camera=camera, scene=scene, progress=progress,
+            options=ReconstructOptions.make(options, python=python, ray_map_dir=ray_map_dir,
+                                            keep_prediction=tmp.get("prediction")))
         progress.release()
         note = reconstruct.demo_note(made)
         if note:  # shown even with --quiet: the result is not what a real checkpoint gives
@@ -175,7 +182,9 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         if "mesh" in made:
             summary.append(f"mesh {len(made['mesh'].data.vertices):,} vertices")
         if "points" in made:
-            summary.append(f"points {len(made['points'].data.points if made['points'].type == 'POINTCLOUD' else made['points'].data.vertices):,}")
+            cloud = made["points"]
+            count = len(cloud.data.points if cloud.type == "POINTCLOUD" else cloud.data.vertices)
+            summary.append(f"points {count:,}")
         if "camera" in made:
             summary.append(f"camera {made['camera']['unik3d_fit_kind']} "
                            f"(fit residual {made['camera']['unik3d_fit_residual_deg']:.3f}°"
@@ -210,7 +219,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
                         os.remove(leftover)
                     except OSError:
                         pass
-    for key, path in targets.items():
+    for path in targets.values():
         progress.say(f"wrote {path}")
     return targets
 

@@ -17,6 +17,7 @@ import bpy
 import numpy as np
 
 from . import materials, mesh, points
+from .cleanup import remove_ids
 
 
 PARTS = ("image", "mesh", "cloud")
@@ -52,7 +53,6 @@ class Prebuilt:
 
     def discard(self, parts: Iterable[str] = PARTS) -> None:
         """Remove the datablocks of these parts (all by default)."""
-        from .reconstruct import remove_ids
         for part in parts:
             remove_ids(self.part_ids[part])
             self.part_ids[part] = []

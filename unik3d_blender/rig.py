@@ -96,7 +96,8 @@ def build_camera(pred: Prediction, name: str, image: bpy.types.Image | None, cre
     """Camera fitted to the predicted rays, the photo as its background, FoV/residual recorded.
 
     `exact_rig` (see `check_exact_rig`) decides whether it becomes the exact OSL rig; its ray map
-    goes to `directory` (default: `ray_map_directory()`) and is packed. A caller's stand-in `fit` that is not a `CameraFit` (only `apply`) is applied as it
+    goes to `directory` (default: `ray_map_directory()`) and is packed. A caller's stand-in `fit`
+    that is not a `CameraFit` (only `apply`) is applied as it
     is: without a stored parametric fit there is nothing to fall back to, so no exact rig."""
     from . import osl_rig
     from .camera_fit import CameraFit

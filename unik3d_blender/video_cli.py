@@ -34,12 +34,26 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def wants_video(argv: list[str]) -> bool:
-    """True when these image-CLI arguments ask for the video pipeline (for `__main__`)."""
+def wants_video(argv: list[str], image_parser: argparse.ArgumentParser | None = None) -> bool:
+    """True when these arguments ask for the video pipeline: --frames or --combine, or an input
+    (the first positional argument, wherever it stands) that is a movie file. Option values are
+    skipped by what the image and video parsers know takes one, so `-o shot.blend clip.mp4` and
+    `--turntable orbit.mp4 photo.jpg` go where their input says."""
     if any(a in ("--frames", "--combine") or a.startswith(("--frames=", "--combine=")) for a in argv):
         return True
-    positional = [a for a in argv if not a.startswith("-")]
-    return bool(positional) and Path(positional[0]).suffix.lower() in MOVIE_EXTENSIONS
+    parsers = [build_parser()] + ([image_parser] if image_parser is not None else [])
+    # argparse has no public list of a parser's options; _actions is the long-standing one.
+    takes_value = {opt for parser in parsers for action in parser._actions
+                   if action.nargs != 0 for opt in action.option_strings}
+    skip_next = False
+    for arg in argv:
+        if skip_next:
+            skip_next = False
+        elif arg.startswith("-") and arg != "-":
+            skip_next = "=" not in arg and arg in takes_value
+        else:
+            return Path(arg).suffix.lower() in MOVIE_EXTENSIONS
+    return False
 
 
 def parse_range(text: str, what: str = "--frames") -> tuple[int, int]:

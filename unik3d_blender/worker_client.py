@@ -85,7 +85,8 @@ class Worker:
         if self.alive():
             return
         env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(self.root)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        inherited = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+        env["PYTHONPATH"] = os.pathsep.join([str(self.root), *inherited])
         env["PYTHONUNBUFFERED"] = "1"
         try:
             self.proc = subprocess.Popen(

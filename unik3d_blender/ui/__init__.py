@@ -34,7 +34,7 @@ def _optional_modules() -> list:
         try:
             found.append(importlib.import_module(name, __package__))
         except ModuleNotFoundError as exc:
-            # Only "that module isn't there (yet)" is silent; a broken import inside it is reported.
+            # A part that is not in this build is silent; a broken import inside one is reported.
             if not (exc.name and name.lstrip(".").split(".")[0] in exc.name):
                 print(f"UniK3D: could not load {name.lstrip('.')}: {exc}", file=sys.stderr)
         except Exception as exc:  # a bug in an optional part must not stop the rest from loading

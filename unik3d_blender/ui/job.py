@@ -1,6 +1,6 @@
-"""From the operator's choices to a `reconstruct.ReconstructJob`, checked before anything changes.
+"""From the operator's choices to a `ReconstructJob`, checked before anything changes.
 
-The job itself (worker, load, predict, build) lives in `reconstruct.py`; here are only the UI's
+The job itself (worker, load, predict, build) lives in `job.py`; here are only the UI's
 concerns: which image and camera the user meant, the preferences, a status line, and the last
 prediction kept so that "Adjust Last Operation" rebuilds without running the network again.
 """
@@ -15,7 +15,9 @@ import bpy
 
 from ..errors import AddonError
 
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".tga", ".exr", ".hdr")
+# What the worker decodes (8/16-bit images). Float EXR/HDR files are not offered: they can be
+# reconstructed as an image datablock (Blender decodes them), not as files (validate.py).
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".tga")
 
 # Worker stages → (start, end) of the overall progress bar.
 _STAGE_SPAN = {"worker": (0.0, 0.05), "load": (0.05, 0.15), "predict": (0.15, 0.9), "build": (0.9, 1.0)}

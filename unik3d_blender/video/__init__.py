@@ -1,4 +1,4 @@
-"""Video strips → animated reconstruction (issue 5): frame-exact, streamed to a PC2 cache.
+"""Video strips → animated reconstruction: frame-exact, streamed to a PC2 cache.
 
 Public API (works in the bpy module and `blender -b --python`):
     reconstruct_strip(strip=None, scene=None, frame_start=None, frame_end=None, step=1, ...)

@@ -1,0 +1,65 @@
+"""What a reconstruction is asked to do: one dataclass, checked when it is made.
+
+`reconstruct_image`, `ReconstructJob`, the operator and the command line all describe a run with
+a `ReconstructOptions`; its fields are the keyword options of `reconstruct_image`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from typing import Any
+
+from . import validate
+from .errors import AddonError
+from .rig import check_exact_rig
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    weights: str | None = None              # file, folder or hub id; None = the bundled model
+    resolution_level: int = 9               # the network's resolution band, 0–9
+    outputs: tuple[str, ...] = validate.OUTPUTS
+    python: str | None = None               # interpreter with torch for the worker
+    device: str = "cpu"
+    allow_network: bool = False             # hub downloads
+    mesh_step: int | None = None            # a mesh vertex every N pixels (None: automatic)
+    points_step: int | None = None          # a point every N pixels (None: automatic)
+    max_stretch: float | None = None        # depth-jump threshold of the mesh cleanup
+    exact_rig: str = "AUTO"                 # auto | always | never
+    ray_map_dir: str | None = None          # where the exact rig's ray map is written
+    keep_prediction: str | None = None      # also copy the raw prediction .npz here
+    worker_root: str | None = None          # the folder holding model/ (default: this extension)
+
+    def __post_init__(self) -> None:
+        checked = {
+            "weights": validate.check_weights(self.weights),
+            "resolution_level": validate.check_resolution_level(self.resolution_level),
+            "outputs": validate.check_outputs(self.outputs),
+            "device": str(self.device or "cpu"),
+            "allow_network": bool(self.allow_network),
+            "mesh_step": validate.check_step(self.mesh_step, "mesh step"),
+            "points_step": validate.check_step(self.points_step, "point step"),
+            "max_stretch": validate.check_max_stretch(self.max_stretch),
+            "exact_rig": check_exact_rig(self.exact_rig),
+        }
+        for key in ("python", "ray_map_dir", "keep_prediction", "worker_root"):
+            value = getattr(self, key)
+            checked[key] = os.fspath(value) if value is not None else None
+        for key, value in checked.items():
+            object.__setattr__(self, key, value)
+
+    @classmethod
+    def make(cls, options: ReconstructOptions | None = None, **fields: Any) -> ReconstructOptions:
+        """`options` with `fields` replaced (or the defaults with `fields`); an unknown keyword is
+        a one-line error naming it."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise AddonError(f"unknown reconstruction option {unknown[0]!r} "
+                             f"(options: {', '.join(sorted(known))})")
+        if options is None:
+            return cls(**fields)
+        if not isinstance(options, cls):
+            raise AddonError(f"options must be a ReconstructOptions, got {type(options).__name__}")
+        return dataclasses.replace(options, **fields) if fields else options

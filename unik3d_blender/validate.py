@@ -1,0 +1,124 @@
+"""Every check of what a caller passes in, in one place, each failure one line (AddonError).
+
+The operator, `reconstruct_image`, `build_from_prediction` and the command line all use these,
+so the same mistake gets the same message wherever it is made, before anything is touched.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Iterable
+
+import numpy as np
+
+from .errors import AddonError
+
+OUTPUTS = ("mesh", "points", "camera")            # the default
+# Every output a caller may ask for: "rays" is the ray-fan visual (viewport only), off by default.
+ALL_OUTPUTS = OUTPUTS + ("rays",)
+# Float images would need Blender's view transform to look as the artist sees them; the worker
+# reads 8/16-bit images only, so these are refused by name instead of failing inside the worker.
+FLOAT_IMAGE_EXTENSIONS = (".exr", ".hdr")
+
+
+def check_outputs(outputs: Iterable[str] | str) -> tuple[str, ...]:
+    if isinstance(outputs, str):
+        outputs = [o for o in outputs.replace(" ", "").split(",") if o]
+    out = tuple(dict.fromkeys(str(o).strip().lower() for o in outputs))
+    bad = [o for o in out if o not in ALL_OUTPUTS]
+    if bad:
+        raise AddonError(f"unknown output {bad[0]!r} (choose from {', '.join(ALL_OUTPUTS)})")
+    if not out:
+        raise AddonError(f"no outputs chosen (choose from {', '.join(ALL_OUTPUTS)})")
+    return out
+
+
+def check_resolution_level(level: Any) -> int:
+    try:
+        value = int(level)
+    except (TypeError, ValueError):
+        raise AddonError(f"resolution level must be an integer 0–9, got {level!r}") from None
+    if value != level and not (isinstance(level, str) and level.strip().lstrip("-").isdigit()):
+        raise AddonError(f"resolution level must be an integer 0–9, got {level!r}")
+    if not 0 <= value <= 9:
+        raise AddonError(f"resolution level must be 0–9, got {value}")
+    return value
+
+
+def check_step(step: Any, what: str) -> int | None:
+    """A density option ("mesh step", "point step"): None (automatic) or a whole number ≥ 1."""
+    if step is None:
+        return None
+    try:
+        value = int(step)
+    except (TypeError, ValueError):
+        raise AddonError(f"{what} must be a whole number of pixels ≥ 1, got {step!r}") from None
+    if isinstance(step, bool) or value < 1 or value != step:
+        raise AddonError(f"{what} must be a whole number of pixels ≥ 1, got {step!r}")
+    return value
+
+
+def check_max_stretch(value: Any) -> float | None:
+    """The mesh's depth-jump threshold: None (the default) or a positive finite number."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+        raise AddonError(f"max stretch must be a positive number, got {value!r}")
+    return float(value)
+
+
+def check_image_path(path: str | os.PathLike) -> str:
+    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    if not os.path.exists(path):
+        raise AddonError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise AddonError(f"{path}: is a directory, not an image")
+    if path.lower().endswith(FLOAT_IMAGE_EXTENSIONS):
+        raise AddonError(f"{path}: float EXR/HDR images are not supported; save it as PNG, JPEG or "
+                         "TIFF as it should look, or open it in Blender and choose the image datablock")
+    try:
+        size = os.path.getsize(path)
+    except OSError as exc:
+        raise AddonError(f"{path}: cannot read ({exc.strerror})") from None
+    if size == 0:
+        raise AddonError(f"{path}: empty file, not an image")
+    if not os.access(path, os.R_OK):
+        raise AddonError(f"{path}: not readable")
+    return path
+
+
+def check_weights(weights: str | os.PathLike | None) -> str | None:
+    """Local paths must exist; hub ids ("owner/name" that is not a path) go to the worker."""
+    if weights is None or weights == "":
+        return None
+    text = os.fspath(weights)
+    expanded = os.path.abspath(os.path.expanduser(text))
+    if os.path.exists(expanded):
+        return expanded
+    looks_like_hub = (text.count("/") == 1 and not text.startswith((".", "/", "~"))
+                      and not os.path.splitext(text)[1])
+    if looks_like_hub:
+        return text
+    raise AddonError(f"{expanded}: weights not found")
+
+
+def load_camera_json(camera: str | os.PathLike | dict) -> dict:
+    """A `{"name", "params"}` camera from a dict or a JSON file, checked for shape."""
+    source = "camera"
+    if not isinstance(camera, dict):
+        path = os.path.abspath(os.fspath(camera))
+        source = path
+        if not os.path.isfile(path):
+            raise AddonError(f"{path}: camera file not found")
+        try:
+            with open(path, encoding="utf-8") as f:
+                camera = json.load(f)
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise AddonError(f"{path}: not a camera JSON file ({str(exc).splitlines()[0]})") from None
+    if not isinstance(camera, dict) or not isinstance(camera.get("name"), str) or "params" not in camera:
+        raise AddonError(f"{source}: a camera needs a \"name\" and a \"params\" list")
+    params = camera["params"]
+    if not isinstance(params, (list, tuple)) or not params or not all(
+            isinstance(p, (int, float)) and not isinstance(p, bool) and np.isfinite(p) for p in params):
+        raise AddonError(f"{source}: camera \"params\" must be a non-empty list of finite numbers")
+    return {"name": camera["name"], "params": [float(p) for p in params]}
