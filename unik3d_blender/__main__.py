@@ -1,5 +1,5 @@
 """`python -m unik3d_blender IMAGE -o OUT.blend [...]`: one photo → a .blend with the camera rig,
-mesh and point cloud (plus optional PLY, glTF and a Cycles preview).
+mesh and point cloud (plus optional PLY, glTF, a two-view Cycles preview and a turntable movie).
 
 Runs with the bpy module; inference happens in the worker (`model/`), started from --python
 (default: this interpreter). Progress goes to stderr. Any bad input gives one line on stderr
@@ -49,7 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-stretch", type=float, default=None, help="depth-jump threshold (default 10)")
     p.add_argument("--ply", default=None, help="also write a PLY (points if made, else the mesh; world frame)")
     p.add_argument("--glb", default=None, help="also write a binary glTF (camera-local, Y up)")
-    p.add_argument("--preview", default=None, help="also render a small Cycles preview PNG through the camera")
+    p.add_argument("--preview", default=None, metavar="PNG",
+                   help="also render a small Cycles preview PNG: the photo's view beside a view from "
+                        "a camera orbited round the reconstruction, which shows its depth")
+    p.add_argument("--turntable", default=None, metavar="MP4",
+                   help="also render a short orbit (48 frames, 320 pixels, Cycles) to an MP4 movie")
     p.add_argument("--prediction", default=None, help="also keep the raw prediction .npz here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     return p
@@ -129,7 +133,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     weights = reconstruct.check_weights(args.weights)
     targets = {"blend": _check_target(args.output, "output", ".blend")}
     for key, ext in (("ply", ".ply"), ("glb", ".glb"), ("preview", ".png"), ("prediction", ".npz"),
-                     ("camera_json", ".json")):
+                     ("camera_json", ".json"), ("turntable", ".mp4")):
         if getattr(args, key):
             targets[key] = _check_target(getattr(args, key), f"{key} output", ext)
     if args.ply and not {"mesh", "points"} & set(outputs):
@@ -140,8 +144,11 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         raise AddonError(f"--points-step must be 1 or more, got {args.points_step}")
     if args.max_stretch is not None and not args.max_stretch > 0:
         raise AddonError(f"--max-stretch must be positive, got {args.max_stretch}")
-    if args.preview and "camera" not in outputs:
-        raise AddonError("--preview needs the camera output (add camera to --outputs)")
+    for key in ("preview", "turntable"):
+        if getattr(args, key) and "camera" not in outputs:
+            raise AddonError(f"--{key} needs the camera output (add camera to --outputs)")
+        if getattr(args, key) and not {"mesh", "points"} & set(outputs):
+            raise AddonError(f"--{key} needs the mesh or points output")
     if args.camera_json and "camera" not in outputs:
         raise AddonError("--camera-json needs the camera output (add camera to --outputs)")
     if len(set(targets.values())) != len(targets):
@@ -152,6 +159,8 @@ def run(args: argparse.Namespace) -> dict[str, str]:
 
     import bpy
     from . import export, preview, worker_client
+    if "turntable" in targets and not bpy.app.build_options.codec_ffmpeg:
+        raise AddonError("--turntable: this Blender was built without FFmpeg, so it cannot write movies")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     python = args.python or worker_client.default_python()
@@ -196,7 +205,11 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             progress.say(f"camera JSON exported (worst error {err:.3f}°)")
         if "preview" in tmp:
             progress.say("rendering preview")
-            preview.render_preview(tmp["preview"], scene=scene, camera=made["camera"])
+            preview.render_views(tmp["preview"], made, scene=scene)
+        if "turntable" in tmp:
+            from . import turntable
+            progress.say("rendering turntable")
+            turntable.render_turntable(tmp["turntable"], made, scene=scene)
         progress.say("saving")
         bpy.ops.wm.save_as_mainfile(filepath=tmp["blend"], check_existing=False)
         for key, path in tmp.items():
