@@ -53,9 +53,13 @@ def kept_settings(scene: bpy.types.Scene, extra: tuple = ()) -> Iterator[None]:
             saved.append((owner_path, name, getattr(_owner(scene, owner_path), name)))
         except AttributeError:
             pass
+    results = {i.name for i in bpy.data.images if i.type == "RENDER_RESULT"}
     try:
         yield
     finally:
+        # A render makes a "Render Result" image: drop it again unless the file had one.
+        for img in [i for i in bpy.data.images if i.type == "RENDER_RESULT" and i.name not in results]:
+            bpy.data.images.remove(img)
         for owner_path, name, value in reversed(saved):
             try:
                 setattr(_owner(scene, owner_path), name, value)

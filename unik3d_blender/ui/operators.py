@@ -157,7 +157,7 @@ class UNIK3D_OT_reconstruct_image(Operator):
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        self._report_done(created)
+        self._report_done(created, context)
         return {'FINISHED'}
 
     # -- blocking: scripts, the bpy module, redo -----------------------------------------------------
@@ -226,7 +226,7 @@ class UNIK3D_OT_reconstruct_image(Operator):
             return {'CANCELLED'}
         if self._kept:
             jobs.remember(self._kwargs_used, self._kept)
-        self._report_done(created)
+        self._report_done(created, context)
         return {'FINISHED'}  # bl_options UNDO: Blender pushes one undo step holding all new data
 
     def cancel(self, context) -> None:
@@ -236,7 +236,9 @@ class UNIK3D_OT_reconstruct_image(Operator):
             job.cancel()
             self._finish_modal(context)
 
-    def _report_done(self, created: dict) -> None:
+    def _report_done(self, created: dict, context) -> None:
+        from .show_result import show_result
+        hint = show_result(created, context)
         collection = created.get("collection")
         where = f" in collection '{collection.name}'" if collection is not None else ""
         names = {"rays": "ray fan"}
@@ -245,7 +247,7 @@ class UNIK3D_OT_reconstruct_image(Operator):
             names["camera"] = "camera (exact rig)"
         kinds = ", ".join(names.get(k, k) for k in ("mesh", "points", "camera", "rays")
                           if created.get(k) is not None)
-        self.report({'INFO'}, f"UniK3D: built {kinds or 'nothing'}{where}")
+        self.report({'INFO'}, f"UniK3D: built {kinds or 'nothing'}{where}" + (f"; {hint}" if hint else ""))
         from ..reconstruct import demo_note
         note = demo_note(created)
         if note:
