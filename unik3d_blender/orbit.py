@@ -7,7 +7,8 @@ photo whether the distances are right or not. A camera moved around the scene sh
   straight ahead, a little higher;
 * fisheyes: a plain perspective camera, pulled back behind the capture point and orbited the same
   way, so that the whole wide view fits;
-* panoramas: a perspective camera outside and above the capture point, looking down at it.
+* panoramas: a perspective camera well outside the capture point and above it, looking at it,
+  with the near half of the surrounding shell cut away (a doll's-house view).
 
 Everything here works on world-space numbers; `new_orbit_camera` makes the (temporary) object.
 """
@@ -111,17 +112,17 @@ def orbit_view(camera: bpy.types.Object, objects, *, azimuth_deg: float = AZIMUT
     lens_mm = sensor = clip = None
     az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
     if kind == "panorama":
-        # From outside the capture point: behind it, well above, looking down at it.
+        # From outside the capture point: far behind it and above, looking at it.
         target = centre.copy()
         flat = np.array([forward[0], forward[1], 0.0])
         if np.linalg.norm(flat) < 1e-6:
             flat = np.array([0.0, 1.0, 0.0])
-        offset = -flat / np.linalg.norm(flat) * 2.5 * dist
-        el = math.radians(45.0) + el
-        angle = 70.0
+        offset = -flat / np.linalg.norm(flat) * 4.0 * dist
+        el = math.radians(25.0) + el
+        angle = 60.0
         # A panorama is a closed shell around the capture point: cut away its near side (a
         # doll's-house view), or all one would see is the outside of the shell.
-        clip = 2.5 * dist - 0.6 * dist
+        clip = 4.0 * dist - 0.15 * dist
     else:
         target = centre + forward * dist
         offset = centre - target
@@ -144,11 +145,13 @@ def orbit_view(camera: bpy.types.Object, objects, *, azimuth_deg: float = AZIMUT
     r, a0, e0 = _spherical(offset)
     location = target + _from_spherical(r, a0 + az, e0 + el)
     side = "RIGHT" if azimuth_deg >= 0 else "LEFT"
-    label = f"ORBIT {abs(azimuth_deg):.0f}° {side}, {math.degrees(el):.0f}° UP"
-    if kind != "pinhole":
-        label += f", PINHOLE {angle:.0f}°, OUTSIDE THE CAPTURE POINT"
-    if clip is not None:
-        label += ", NEAR SIDE CUT AWAY"
+    turn = f"{abs(azimuth_deg):.0f}° {side}, {math.degrees(el):.0f}° UP"
+    if kind == "pinhole":
+        label = f"ORBIT {turn}"
+    elif kind == "fisheye":
+        label = f"PULLED BACK, {turn}, PINHOLE {angle:.0f}°"
+    else:
+        label = f"FROM OUTSIDE, {turn}, NEAR HALF CUT AWAY"
     return OrbitView(kind, location, target, dist, lens_mm, sensor, angle, label, clip)
 
 

@@ -249,7 +249,7 @@ def render_views(path: str, made: dict, *, scene: bpy.types.Scene | None = None,
         orbit.remove_camera(side)
         shutil.rmtree(work, ignore_errors=True)
     canvas, boxes = compose_panels(
-        photo_px, side_px, ("PHOTO VIEW: THROUGH THE RECONSTRUCTED CAMERA", "SIDE VIEW: " + view.label),
+        photo_px, side_px, ("PHOTO VIEW (THE RECONSTRUCTED CAMERA)", "SIDE VIEW: " + view.label),
         model_label(made.get("rig")))
     write_png(path, canvas)
     return {"path": path, "panels": boxes, "view": view}
