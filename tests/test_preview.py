@@ -313,3 +313,53 @@ def test_reconstruct_image_operator_selects_what_it_built(addon_on_fake_worker, 
     selected = sorted(o.name for o in bpy.context.view_layer.objects if o.select_get())
     assert selected == sorted(o.name for o in coll.objects)
     assert bpy.context.view_layer.objects.active.type == "CAMERA"
+
+
+def test_cli_writes_the_two_view_preview_and_a_turntable(tmp_path):
+    """`python -m unik3d_blender IMAGE --preview P --turntable T` with the bundled demo model."""
+    pytest.importorskip("torch")
+    from PIL import Image
+    if not (ROOT / "model" / "weights_demo" / "model.safetensors").exists():
+        pytest.skip("no bundled demo model")
+    u, v = np.meshgrid(np.arange(64), np.arange(48))
+    photo = tmp_path / "photo.png"
+    Image.fromarray(np.stack([u * 4, v * 5, (u * v) % 256], -1).astype(np.uint8)).save(photo)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "unik3d_blender", str(photo), "--resolution-level", "0",
+                           "-o", str(out / "r.blend"), "--preview", str(out / "p.png"),
+                           "--turntable", str(out / "t.mp4")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(os.listdir(out)) == ["p.png", "r.blend", "t.mp4"]
+    shown = np.asarray(Image.open(out / "p.png").convert("RGB"))
+    assert shown.shape[1] > 2 * 64 and shown.shape[0] > 48          # two panels over captions
+    av = pytest.importorskip("av")
+    with av.open(str(out / "t.mp4")) as movie:
+        assert sum(1 for _ in movie.decode(video=0)) == 48
+    bpy.ops.wm.open_mainfile(filepath=str(out / "r.blend"))
+    assert not [o for o in bpy.data.objects if "Orbit" in o.name]
+    assert bpy.context.scene.camera.name == "photo Camera"
+    rig = next(o for o in bpy.data.collections["photo"].objects if o.type == "EMPTY")
+    assert rig["unik3d_demo_weights"]                               # what the caption named
+    assert preview.model_label(rig).startswith("MODEL: BUNDLED DEMO")
+
+
+def test_captions_name_the_views_and_the_model(bpy_fresh):
+    left = np.full((40, 200, 3), 0.5, np.float32)
+    right = np.full((40, 200, 3), 0.3, np.float32)
+    canvas, boxes = preview.compose_panels(left, right, ("PHOTO VIEW", "SIDE VIEW"), "MODEL: DEMO")
+    assert boxes == [(0, 0, 200, 40), (204, 0, 404, 40)]
+    np.testing.assert_array_equal(canvas[:40, :200], left)
+    np.testing.assert_array_equal(canvas[:40, 204:], right)
+    for text, x, y in (("PHOTO VIEW", 3, 42), ("SIDE VIEW", 207, 42), ("MODEL: DEMO", 3, 53)):
+        mask = bitmap_font.text_mask(text)
+        ink = canvas[y:y + mask.shape[0], x:x + mask.shape[1]].min(axis=-1) > 0.3
+        np.testing.assert_array_equal(ink, mask, err_msg=text)
+    rig = bpy.data.objects.new("Rig", None)
+    assert "NOT RECORDED" in preview.model_label(rig)
+    rig["unik3d_demo_weights"], rig["unik3d_arch"] = True, "vits"
+    assert preview.model_label(rig).startswith("MODEL: BUNDLED DEMO")
+    rig["unik3d_demo_weights"], rig["unik3d_arch"] = False, "vitl"
+    rig["unik3d_weights"] = "/models/unik3d-vitl/"
+    assert preview.model_label(rig) == "MODEL: OFFICIAL UNIK3D VITL CHECKPOINT unik3d-vitl"
