@@ -363,3 +363,41 @@ def test_captions_name_the_views_and_the_model(bpy_fresh):
     rig["unik3d_demo_weights"], rig["unik3d_arch"] = False, "vitl"
     rig["unik3d_weights"] = "/models/unik3d-vitl/"
     assert preview.model_label(rig) == "MODEL: OFFICIAL UNIK3D VITL CHECKPOINT unik3d-vitl"
+
+
+_PREVIEW_42 = r"""
+import json, os, sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+import bpy
+bpy.ops.wm.read_homefile(use_empty=True)
+from unik3d_blender import preview, reconstruct, turntable
+from unik3d_blender.prediction import Prediction
+from unik3d_blender.ui import show_result
+made = reconstruct.build_from_prediction(Prediction.load(sys.argv[3]), "wall", ("mesh", "points", "camera"))
+out = os.path.join(sys.argv[2], "p.png")
+info = preview.render_views(out, made, max_size=64, samples=2)
+img = preview.read_png(out)
+filled = [float(np.mean(np.abs(img[y0:y1, x0:x1] - np.asarray(preview.BACKGROUND)).max(axis=-1) > 0.06))
+          for x0, y0, x1, y1 in info["panels"]]
+movie = os.path.join(sys.argv[2], "t.mp4")
+turntable.render_turntable(movie, made, frames=3, max_size=64, samples=2)
+show_result.show_result(made, bpy.context)
+r = {"version": list(bpy.app.version), "filled": filled, "kind": info["view"].kind,
+     "movie": os.path.getsize(movie), "objects": sorted(o.name for o in bpy.data.objects),
+     "worlds": [w.name for w in bpy.data.worlds], "active": bpy.context.view_layer.objects.active.name}
+print("RESULT " + json.dumps(r))
+"""
+
+
+def test_preview_and_turntable_on_blender_42(run42, tmp_path):
+    pred = wall_prediction(True)
+    npz = tmp_path / "wall.npz"
+    np.savez(npz, points=pred.points, rays=pred.rays, distance=pred.distance, depth=pred.depth,
+             confidence=pred.confidence, image=pred.image)
+    r = run42(_PREVIEW_42, str(tmp_path), str(npz))
+    assert r["version"][:2] == [4, 2] and r["kind"] == "pinhole"
+    assert min(r["filled"]) > 0.3
+    assert r["movie"] > 0
+    assert r["objects"] == ["wall Camera", "wall Mesh", "wall Points", "wall Rig"]
+    assert r["worlds"] == [] and r["active"] == "wall Camera"
