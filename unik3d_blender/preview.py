@@ -236,8 +236,10 @@ def render_views(path: str, made: dict, *, scene: bpy.types.Scene | None = None,
     work = tempfile.mkdtemp(prefix="unik3d_preview_")
     side = None
     try:
-        with kept_settings(scene), plain_world(scene):
+        with kept_settings(scene, ((("render", "use_persistent_data"),))), plain_world(scene):
             set_quick_cycles(scene, max_size, samples)
+            # Only the camera changes between the two renders: keep the scene loaded.
+            scene.render.use_persistent_data = True
             scene.camera = camera
             _still_png(scene, os.path.join(work, "photo.png"))
             side = orbit.new_orbit_camera(view, scene)
