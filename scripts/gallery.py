@@ -84,7 +84,6 @@ def reconstructions(work: Path, out: Path, args: argparse.Namespace) -> list[Pat
 def evaluation_plot(work: Path, out: Path, args: argparse.Namespace) -> Path:
     data = work / "synth"
     run = dict(cwd=ROOT, check=True)
-    # NOTE for the restructure: these two module names move to `synth` and `training.evaluate`.
     subprocess.run([sys.executable, "-m", "unik3d_blender.synth", "--out", str(data),
                     "--count", str(args.synth_count), "--seed", str(args.seed), "--size", "160x120"], **run)
     png = work / "evaluation.png"
