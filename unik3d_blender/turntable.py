@@ -11,7 +11,6 @@ and camera are put back afterwards.
 """
 from __future__ import annotations
 
-import math
 import os
 import shutil
 import tempfile
