@@ -14,6 +14,7 @@ from unik3d_blender.__main__ import _is_video_call  # noqa: E402
     (["--weights", "w.safetensors", "-o", "a.blend", "clip.MOV"], True),
     (["-o", "a.blend", "--lens-samples", "3", "clip.mkv"], True),     # a video option's value
     (["-o", "a.blend", "photo.jpg"], False),
+    (["--turntable", "orbit.mp4", "-o", "a.blend", "photo.jpg"], False),   # an output, not the input
     (["--camera", "cam.json", "-o", "a.blend", "photo.jpg"], False),
     (["--prediction", "p.npz", "photo.jpg", "-o", "a.blend"], False),
     (["--output=a.blend", "clip.webm"], True),
