@@ -116,7 +116,8 @@ class Predictor:
                 resolution_level: int = 9) -> dict[str, np.ndarray]:
         """Points (H,W,3, OpenCV frame), rays (H,W,3), depth, distance, confidence (H,W) at the
         input size, plus intrinsics (hFoV, vFoV, cx, cy at the network size), sh_coeffs (15,3),
-        the loaded image and net_hw. A camera or ray map replaces the predicted rays."""
+        the loaded image, net_hw, the network-resolution rays net_rays (Hn,Wn,3) and the paddings
+        (left, right, top, bottom) the input got before the resize. A camera or ray map replaces the predicted rays."""
         img = load_image(image)
         h0, w0 = img.shape[:2]
         plan = preprocess.make_plan(h0, w0, resolution_level, self.arch.pixels_bounds,
@@ -151,6 +152,11 @@ def to_numpy(out: Mapping[str, torch.Tensor], net_out: Mapping[str, torch.Tensor
         "sh_coeffs": net_out["sh_coeffs"][0].float().cpu().numpy(),
         "image": img,
         "net_hw": np.array(plan.net_hw, dtype=np.int64),
+        # The rays on the network grid and the paddings: with them the add-on reproduces the
+        # full-size rays above exactly (bilinear, cropped, renormalised) from ~0.6 MP instead of
+        # storing the photo's size (unik3d_blender/ray_grid.py).
+        "net_rays": hwc(net_out["rays"]),
+        "paddings": np.array(plan.paddings, dtype=np.int64),
     }
 
 

@@ -202,7 +202,7 @@ def test_setup_camera_adds_the_rig_only_when_worth_it(bpy_fresh, tmp_path):
     wobbly = _stereographic(20, 16) + 0.03 * np.sin(np.arange(20) * 0.9)[None, :, None]
     cam2 = bpy_fresh.data.cameras.new("wobbly")
     if not compat.HAS_CUSTOM_CAMERA:
-        fit, used = osl_rig.setup_camera(cam2, wobbly, exact="PARAMETRIC")
+        fit, used = osl_rig.setup_camera(cam2, wobbly, exact="NEVER")
         assert not used
         return
     fit, used = osl_rig.setup_camera(cam2, wobbly, directory=tmp_path)
@@ -212,5 +212,5 @@ def test_setup_camera_adds_the_rig_only_when_worth_it(bpy_fresh, tmp_path):
     osl_rig.use_exact(cam2)
     assert cam2.type == "CUSTOM"
     from unik3d_blender.errors import AddonError
-    with pytest.raises(AddonError, match="AUTO, EXACT or PARAMETRIC"):
+    with pytest.raises(AddonError, match="AUTO, ALWAYS, NEVER"):
         osl_rig.setup_camera(cam2, wobbly, exact="yes")

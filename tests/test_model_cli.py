@@ -15,7 +15,8 @@ from model import runner
 from model.errors import UniK3DError
 
 ROOT = Path(__file__).resolve().parents[1]
-KEYS = {"points", "rays", "depth", "distance", "confidence", "intrinsics", "sh_coeffs", "image", "net_hw"}
+KEYS = {"points", "rays", "depth", "distance", "confidence", "intrinsics", "sh_coeffs", "image", "net_hw",
+        "net_rays", "paddings"}
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:

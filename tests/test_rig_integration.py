@@ -81,7 +81,7 @@ def test_a_pinhole_prediction_stays_a_plain_perspective_camera(bpy_fresh, tmp_pa
     assert not list(tmp_path.iterdir()) and not bpy.data.images
 
 
-@pytest.mark.parametrize("never", ["never", "NEVER", "parametric"])
+@pytest.mark.parametrize("never", ["never", "NEVER", " Never "])
 def test_never_keeps_the_parametric_camera(bpy_fresh, tmp_path, never):
     made = reconstruct.build_from_prediction(prediction(warped_rays()), "warp", ("camera",),
                                              exact_rig=never, ray_map_dir=tmp_path)

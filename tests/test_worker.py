@@ -14,7 +14,8 @@ import pytest
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
-KEYS = {"points", "rays", "depth", "distance", "confidence", "intrinsics", "sh_coeffs", "image", "net_hw"}
+KEYS = {"points", "rays", "depth", "distance", "confidence", "intrinsics", "sh_coeffs", "image", "net_hw",
+        "net_rays", "paddings"}
 
 
 class Client:

@@ -15,8 +15,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .lens import rays_from_props
 from .errors import AddonError
+from .lens import rays_from_props
 
 # Simplest first: AUTO keeps the first model whose error is within the tolerance of the best.
 KINDS = ("PERSP", "FISHEYE_EQUIDISTANT", "FISHEYE_EQUISOLID", "EQUIRECTANGULAR",
@@ -420,8 +420,8 @@ def _cylinder_init(s: _Samples) -> np.ndarray | None:
 # --------------------------------------------------------------------------------------------
 # Levenberg–Marquardt on the ray residual
 
-def _lm(residual: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, scale: np.ndarray,
-        iters: int = 40) -> np.ndarray:
+def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray], p0: np.ndarray,
+                        scale: np.ndarray, iters: int = 40) -> np.ndarray:
     """Minimise ‖residual(p)‖² from p0; forward-difference Jacobian with steps 1e-6·scale."""
     p = np.asarray(p0, dtype=np.float64).copy()
     r = residual(p)
@@ -483,21 +483,21 @@ def _fit_kind(kind: str, s: _Samples) -> dict[str, Any] | None:
         if p is None:
             return None
         to_props = lambda q: _persp_props(q, w, h)  # noqa: E731
-        p = _lm(_residual_fn(to_props, s), p, np.array([abs(p[0]), w, h], float))
+        p = levenberg_marquardt(_residual_fn(to_props, s), p, np.array([abs(p[0]), w, h], float))
         return to_props(p)
     if kind == "FISHEYE_EQUIDISTANT":
         p = _equidistant_init(s)
         if p is None:
             return None
         to_props = lambda q: _equidistant_props(q, w, h)  # noqa: E731
-        p = _lm(_residual_fn(to_props, s), p, np.array([1.0, 1.0, 1.0]))
+        p = levenberg_marquardt(_residual_fn(to_props, s), p, np.array([1.0, 1.0, 1.0]))
         return to_props(p)
     if kind == "FISHEYE_EQUISOLID":
         p = _equisolid_init(s)
         if p is None:
             return None
         to_props = lambda q: _equisolid_props(q, w, h)  # noqa: E731
-        p = _lm(_residual_fn(to_props, s), p, np.array([abs(p[0]), w, h], float))
+        p = levenberg_marquardt(_residual_fn(to_props, s), p, np.array([abs(p[0]), w, h], float))
         return _equisolid_props(p, w, h, _equisolid_fov(p, w, h, s))
     if kind == "FISHEYE_LENS_POLYNOMIAL":
         # Principal point from the equisolid solve (any radial lens gives a usable centre).
@@ -505,19 +505,19 @@ def _fit_kind(kind: str, s: _Samples) -> dict[str, Any] | None:
         centre = e[1:3] if e is not None else np.array([w / 2.0, h / 2.0])
         p = _poly_init(s, centre)
         to_props = lambda q: _poly_props(q, w, h)  # noqa: E731
-        p = _lm(_residual_fn(to_props, s), p, np.array([w, h, 1, 1, 1, 1, 1], float), iters=60)
+        p = levenberg_marquardt(_residual_fn(to_props, s), p, np.array([w, h, 1, 1, 1, 1, 1], float), iters=60)
         return _poly_props(p, w, h, _poly_fov(p, w, h, s))
     if kind == "EQUIRECTANGULAR":
         p = _equirect_init(s)
         to_props = lambda q: _equirect_props(q, w, h)  # noqa: E731
-        p = _lm(_residual_fn(to_props, s), p, np.ones(4))
+        p = levenberg_marquardt(_residual_fn(to_props, s), p, np.ones(4))
         return to_props(p)
     if kind == "CENTRAL_CYLINDRICAL":
         p = _cylinder_init(s)
         if p is None:
             return None
         to_props = lambda q: _cylinder_props(q, w, h)  # noqa: E731
-        p = _lm(_residual_fn(to_props, s), p, np.ones(4))
+        p = levenberg_marquardt(_residual_fn(to_props, s), p, np.ones(4))
         return to_props(p)
     raise AddonError(f"fit_camera: unknown kind {kind!r} (use AUTO or one of {', '.join(KINDS)})")
 

@@ -26,16 +26,29 @@ from typing import Any
 
 import numpy as np
 
-from .lens import _fit_side, _sensor_mm, camera_props, rays_from_props
+from .camera_fit import CameraFit, angles_deg, levenberg_marquardt
 from .errors import AddonError
+from .lens import camera_props, fit_side, rays_from_props, sensor_mm
 
 # Fisheye624 unprojects with tan θ: stay clear of 90°.
 _FISHEYE624_MAX_DEG = 89.0
 
 
 def _source_props(source: Any, width: int | None, height: int | None) -> tuple[dict, int, int]:
-    """(Blender properties, W, H) of a CameraFit, a props dict or a bpy camera."""
-    from .camera_fit import CameraFit
+    """(Blender properties, W, H) of a CameraFit, a props dict, a bpy camera or camera object.
+
+    A UniK3D camera (it stores its parametric fit) defaults to the photo's size it was fitted at."""
+    if getattr(source, "type", None) == "CAMERA" and hasattr(source, "data"):   # an object
+        stored = source.data.get("unik3d_parametric")
+        if not stored and not (width and height):
+            raise AddonError(f"{source.name!r} is not a UniK3D camera (reconstruct an image with the "
+                             "camera output), or give the render width and height")
+        if stored:
+            w, h = json.loads(stored)["resolution"]
+            width, height = width or int(w), height or int(h)
+        source = source.data
+    elif source is None or (hasattr(source, "bl_rna") and not hasattr(source, "sensor_fit")):
+        raise AddonError(f"{getattr(source, 'name', source)!r} is not a UniK3D camera")
     if isinstance(source, CameraFit):
         w, h = source.resolution
         return dict(source.params), int(width or w), int(height or h)
@@ -74,7 +87,7 @@ def _fisheye_radial(props: dict, w: int, h: int) -> tuple[float, float, float, f
     if ptype == "FISHEYE_EQUIDISTANT":
         fov = float(props["fisheye_fov"])
         return w / fov, h / fov, cx, cy, lambda t: t
-    sw, sh = _sensor_mm(props, w, h)
+    sw, sh = sensor_mm(props, w, h)
     px_per_mm = w / sw
     if ptype == "FISHEYE_EQUISOLID":
         lens = float(props["fisheye_lens"])
@@ -123,7 +136,6 @@ def _fisheye624(props: dict, w: int, h: int) -> tuple[dict, float]:
 
 
 def _mei(props: dict, w: int, h: int) -> tuple[dict, float]:
-    from .camera_fit import _lm
     fx, fy, cx, cy, g = _fisheye_radial(props, w, h)
     theta = _theta_samples(props, w, h)
     target = g(theta)
@@ -134,7 +146,7 @@ def _mei(props: dict, w: int, h: int) -> tuple[dict, float]:
         return s * rho * (1.0 + k1 * rho ** 2 + k2 * rho ** 4)
 
     # Start from the unit sphere with ξ = 1 (stereographic), scaled to match the slope at 0.
-    p = _lm(lambda q: radius(q) - target, np.array([2.0, 1.0, 0.0, 0.0]), np.ones(4), iters=100)
+    p = levenberg_marquardt(lambda q: radius(q) - target, np.array([2.0, 1.0, 0.0, 0.0]), np.ones(4), iters=100)
     err = _angle_error_deg(radius(p), target, theta)
     s, xi, k1, k2 = (float(x) for x in p)
     return {"name": "MEI", "params": [fx * s, fy * s, cx, cy, k1, k2, 0.0, 0.0, xi]}, err
@@ -173,7 +185,6 @@ def _spherical(props: dict, w: int, h: int) -> tuple[dict, float]:
     lon = (uu - (wp - 1) / 2) / (wp - 1) * hfov
     lat = (vv - (hp - 1) / 2) / (hp - 1) * vfov
     official = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
-    from .camera_fit import angles_deg
     err = float(angles_deg(official, rays).max())
     return cam, err
 
@@ -184,7 +195,7 @@ def export_camera_json(source: Any, width: int | None = None,
     props, w, h = _source_props(source, width, height)
     ctype = props.get("type")
     if ctype == "PERSP":
-        horizontal, size = _fit_side(props, w, h)
+        horizontal, size = fit_side(props, w, h)
         side = w if horizontal else h
         f = float(props["lens"]) * side / size
         cx = w / 2.0 - float(props.get("shift_x", 0.0)) * side
@@ -211,9 +222,26 @@ def camera_json(source: Any, width: int | None = None, height: int | None = None
 
 def write_camera_json(source: Any, path: str | os.PathLike, width: int | None = None,
                       height: int | None = None) -> float:
-    """Write the camera JSON to `path`; returns the export's worst angular error in degrees."""
+    """Write `source` (a UniK3D camera object, a CameraFit, a Blender camera or its properties;
+    `width`/`height` the render size, default: the size a UniK3D camera was fitted at) as the
+    official `{"name", "params"}` JSON, atomically (a temporary name renamed at the end). Returns
+    the export's worst angular error in degrees."""
+    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    if os.path.isdir(path):
+        raise AddonError(f"{path}: the camera JSON target is a directory")
+    folder = os.path.dirname(path)
+    if not os.path.isdir(folder):
+        raise AddonError(f"{path}: folder {folder} does not exist")
     cam, err = export_camera_json(source, width, height)
-    with open(path, "w", encoding="utf-8") as fh:
-        json.dump(cam, fh, indent=1)
-        fh.write("\n")
+    tmp = f"{path}.part{os.getpid()}"
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(cam, fh, indent=1)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise AddonError(f"{path}: cannot write the camera JSON ({exc.strerror or exc})") from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
     return err

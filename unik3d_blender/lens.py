@@ -15,8 +15,10 @@ checked against bpy 5.0.1 by rendering in tests/test_camera_render.py):
 * FISHEYE_EQUISOLID and FISHEYE_LENS_POLYNOMIAL measure the sensor in mm (width × height from the
   sensor fit and the render aspect); FISHEYE_EQUIDISTANT stretches its FoV over width and height.
 
-Everything here is numpy only and reads the camera through plain attribute access, so the pure
-ray maths also works (and is tested) without Blender.
+The ray maths imports numpy and nothing of this package above `errors` / `ray_map`, and reads a
+camera through plain attribute access, so it works (and is tested) without Blender. Only
+`camera_rays` of a CUSTOM rig camera (its map is an image datablock) and `render_rays` (a Cycles
+render) need bpy, imported inside them.
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .errors import AddonError
+from .ray_map import rig_rays
 
 # The Blender properties that decide a camera's rays, per camera/panorama type.
 COMMON_PROPS = ("type", "sensor_fit", "sensor_width", "sensor_height", "shift_x", "shift_y")
@@ -61,15 +64,17 @@ def camera_props(camera_data: Any) -> dict[str, Any]:
     return props
 
 
-def pixel_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel-centre coordinates (u = col + 0.5, v = row + 0.5), each (H, W) float64."""
+def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates (u = col + 0.5, v = row + 0.5), each (H, W) float64.
+
+    (height, width), the order of `model.cameras.pixel_grid`."""
     u = np.arange(width, dtype=np.float64) + 0.5
     v = np.arange(height, dtype=np.float64) + 0.5
     uu, vv = np.meshgrid(u, v)
     return uu, vv
 
 
-def _fit_side(props: Mapping[str, Any], width: int, height: int) -> tuple[bool, float]:
+def fit_side(props: Mapping[str, Any], width: int, height: int) -> tuple[bool, float]:
     """(horizontal?, sensor size in mm) as Cycles' sensor fitting decides them."""
     fit = props.get("sensor_fit", "AUTO")
     if fit == "AUTO":
@@ -81,9 +86,9 @@ def _fit_side(props: Mapping[str, Any], width: int, height: int) -> tuple[bool, 
     raise AddonError(f"camera sensor_fit {fit!r} is not AUTO, HORIZONTAL or VERTICAL")
 
 
-def _sensor_mm(props: Mapping[str, Any], width: int, height: int) -> tuple[float, float]:
+def sensor_mm(props: Mapping[str, Any], width: int, height: int) -> tuple[float, float]:
     """Sensor width and height in mm as the fisheye kernels see them (aspect from the render)."""
-    horizontal, size = _fit_side(props, width, height)
+    horizontal, size = fit_side(props, width, height)
     if horizontal:
         return size, size * height / width
     return size * width / height, size
@@ -106,7 +111,7 @@ def rays_from_props(props: Mapping[str, Any], width: int, height: int,
     circle); `clip=False` extrapolates the formulas there instead (used while fitting).
     """
     if u is None or v is None:
-        u, v = pixel_grid(width, height)
+        u, v = pixel_grid(height, width)
     u = np.asarray(u, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     ctype = props.get("type", "PERSP")
@@ -114,7 +119,7 @@ def rays_from_props(props: Mapping[str, Any], width: int, height: int,
     shift_y = float(props.get("shift_y", 0.0))
 
     if ctype == "PERSP":
-        horizontal, size = _fit_side(props, width, height)
+        horizontal, size = fit_side(props, width, height)
         side = width if horizontal else height
         f = float(props["lens"]) * side / size
         cx = width / 2.0 - shift_x * side
@@ -136,7 +141,7 @@ def rays_from_props(props: Mapping[str, Any], width: int, height: int,
             theta = r * fov * 0.5
             outside = r > 1.0
         else:
-            sw, sh = _sensor_mm(props, width, height)
+            sw, sh = sensor_mm(props, width, height)
             a = (pu - 0.5) * sw
             b = (pv - 0.5) * sh
             r = np.hypot(a, b)
@@ -208,8 +213,7 @@ def camera_rays(camera_data: Any, width: int, height: int, *, extrapolate: bool 
     if width < 1 or height < 1:
         raise AddonError(f"camera_rays: resolution {width}×{height} must be at least 1×1")
     if getattr(camera_data, "type", None) == "CUSTOM":
-        from . import osl_rig
-        return osl_rig.rig_rays(camera_data, width, height)
+        return rig_rays(camera_data, width, height)
     return rays_from_props(camera_props(camera_data), width, height, clip=not extrapolate)
 
 

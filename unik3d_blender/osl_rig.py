@@ -1,10 +1,17 @@
 """Exact camera rig: a Cycles CUSTOM (OSL) camera that renders every pixel's predicted ray.
 
 Blender ≥ 4.5 only (`compat.HAS_CUSTOM_CAMERA`). The rays go into a float EXR (RGB = OpenCV ray,
-A = 1 where the pixel has a ray) written next to the .blend — or to a temporary folder for an
+A = 1 where the texel has a ray) written next to the .blend — or to a temporary folder for an
 unsaved file — and optionally packed so the .blend carries it; `ensure_ray_map_file` writes the
-file back from the packed copy when it is missing. The OSL shader (`ray_map_camera.osl`) looks
-each pixel up with nearest filtering.
+file back from the packed copy when it is missing.
+
+Two map layouts (`unik3d_ray_map_layout` on the camera), both read by `ray_map_camera.osl`:
+
+* "NETWORK": the rays on the network's own grid (~0.6 MP whatever the photo's size) with the
+  paddings the photo got; the shader repeats the official resize (bilinear, align_corners=False,
+  cropped, renormalised; `ray_grid`), so every full-size pixel gets exactly its predicted ray.
+* "FULL" (files made before, and predictions without network rays): one texel per photo pixel,
+  nearest lookup.
 
 The parametric fit stays stored on the camera (`unik3d_parametric`, JSON) as the fallback for
 EEVEE, Workbench and Blender < 4.5: `use_parametric` / `use_exact` switch between the two.
@@ -21,13 +28,17 @@ from typing import Any
 
 import numpy as np
 
-from . import compat
+from . import compat, ray_grid
+from .camera_fit import CameraFit, fit_camera
 from .errors import AddonError
+from .ray_map import NETWORK, map_image, rig_rays  # noqa: F401  (rig_rays: public here too)
 
 SHADER_FILE = Path(__file__).with_name("ray_map_camera.osl")
 SHADER_TEXT = "unik3d_ray_map.osl"
 # Offer the exact rig when the best parametric camera is off by more than this (mean, degrees).
 EXACT_THRESHOLD_DEG = 0.1
+# When to build the exact rig, as the CLI (`--exact-rig auto|always|never`) and the operator say.
+EXACT_MODES = ("AUTO", "ALWAYS", "NEVER")
 
 
 def recommend_exact(fit: Any, threshold_deg: float = EXACT_THRESHOLD_DEG) -> bool:
@@ -36,25 +47,28 @@ def recommend_exact(fit: Any, threshold_deg: float = EXACT_THRESHOLD_DEG) -> boo
         not np.isfinite(fit.residual_deg) or fit.residual_deg > threshold_deg or fit.coverage < 1.0)
 
 
-def setup_camera(camera_data: Any, rays: Any, fit: Any = None, *, exact: str = "AUTO",
+def setup_camera(camera_data: Any, rays: Any, fit: CameraFit | None = None, *, exact: str = "AUTO",
                  threshold_deg: float = EXACT_THRESHOLD_DEG,
-                 directory: str | os.PathLike | None = None, pack: bool = True) -> tuple[Any, bool]:
+                 directory: str | os.PathLike | None = None, pack: bool = True,
+                 net_rays: Any = None, paddings: Any = None) -> tuple[CameraFit, bool]:
     """Fit (unless given) and apply the camera; add the exact rig when asked or worth it.
 
-    `exact`: "AUTO" (the rig when `recommend_exact`), "EXACT" (always; Blender ≥ 4.5) or
-    "PARAMETRIC" (never). The parametric fit is stored on the camera either way, so
-    `use_parametric` / `use_exact` can switch later. Returns (fit, whether the rig is active).
+    `exact`: one of EXACT_MODES — "AUTO" (the rig when `recommend_exact`), "ALWAYS" (Blender
+    ≥ 4.5) or "NEVER". The parametric fit is stored on the camera either way, so
+    `use_parametric` / `use_exact` can switch later. `net_rays` + `paddings` (the prediction's
+    network-resolution rays) give the small "NETWORK" map, else the map is `rays` at full size.
+    Returns (fit, whether the rig is active).
     """
-    if exact not in ("AUTO", "EXACT", "PARAMETRIC"):
-        raise AddonError(f"camera rig: exact must be AUTO, EXACT or PARAMETRIC, got {exact!r}")
+    if exact not in EXACT_MODES:
+        raise AddonError(f"camera rig: exact must be {', '.join(EXACT_MODES)}, got {exact!r}")
     if fit is None:
-        from .camera_fit import fit_camera
         fit = fit_camera(rays)
     fit.apply(camera_data)
     camera_data["unik3d_parametric"] = json.dumps(fit.to_dict())
-    use = exact == "EXACT" or (exact == "AUTO" and recommend_exact(fit, threshold_deg))
+    use = exact == "ALWAYS" or (exact == "AUTO" and recommend_exact(fit, threshold_deg))
     if use:
-        build_exact_rig(camera_data, rays, fit, directory=directory, pack=pack)
+        build_exact_rig(camera_data, rays, fit, directory=directory, pack=pack,
+                        net_rays=net_rays, paddings=paddings)
     camera_data["unik3d_exact_rig"] = bool(use)
     return fit, bool(use)
 
@@ -66,6 +80,18 @@ def _check_rays(rays: Any) -> np.ndarray:
     if arr.dtype not in (np.float32, np.float64):
         arr = arr.astype(np.float32)
     return arr
+
+
+def net_map_pixels(net_rays: Any) -> np.ndarray:
+    """(Hn, Wn, 4) float32 RGBA of a network map, rows bottom-first: the rays as they are (the
+    official resize blends them before renormalising, so they must not be normalised here; a
+    known camera's zero rays in the padding stay zero) and A = 1 where finite."""
+    arr = np.asarray(net_rays, dtype=np.float32)[::-1]
+    out = np.empty(arr.shape[:2] + (4,), dtype=np.float32)
+    valid = np.isfinite(arr).all(axis=-1)
+    out[..., :3] = np.where(valid[..., None], arr, 0.0)
+    out[..., 3] = valid
+    return out
 
 
 def ray_map_pixels(rays: Any) -> np.ndarray:
@@ -92,10 +118,14 @@ def _default_directory() -> str:
     return os.path.join(tempfile.gettempdir(), "unik3d")
 
 
-def write_ray_map(rays: Any, path: str | os.PathLike, *, pack: bool = False, name: str | None = None):
-    """Write the ray map EXR (32-bit float, Non-Color) and return its `bpy.types.Image`."""
+def write_ray_map(rays: Any, path: str | os.PathLike, *, pack: bool = False, name: str | None = None,
+                  pixels: np.ndarray | None = None):
+    """Write the ray map EXR (32-bit float, Non-Color) and return its `bpy.types.Image`.
+
+    `pixels`: the RGBA rows bottom-first as they are to be stored (default: `ray_map_pixels(rays)`)."""
     import bpy
-    pixels = ray_map_pixels(rays)
+    if pixels is None:
+        pixels = ray_map_pixels(rays)
     h, w = pixels.shape[:2]
     path = os.path.abspath(os.fspath(path))
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -166,11 +196,14 @@ def _compile(camera_data: Any) -> None:
                          + ("; ".join(messages) or "no bytecode"))
 
 
-def build_exact_rig(camera_data: Any, rays: Any, fit: Any = None, *,
+def build_exact_rig(camera_data: Any, rays: Any, fit: CameraFit | None = None, *,
                     directory: str | os.PathLike | None = None, name: str | None = None,
-                    pack: bool = True) -> Any:
+                    pack: bool = True, net_rays: Any = None, paddings: Any = None) -> Any:
     """Turn `camera_data` into a CUSTOM camera that renders exactly `rays` (H, W, 3, OpenCV).
 
+    With `net_rays` (Hn, Wn, 3) and `paddings` (left, right, top, bottom) — what the network
+    predicted, of which `rays` is the official resize — only the network map is stored and the
+    shader resizes it per pixel ("NETWORK" layout); otherwise `rays` themselves ("FULL").
     `fit` (a `CameraFit`) is stored as the parametric fallback (see `use_parametric`). The EXR goes
     to `directory` (default: next to the saved .blend, else a temporary folder) and is packed into
     the .blend when `pack`. Returns the camera data.
@@ -180,27 +213,55 @@ def build_exact_rig(camera_data: Any, rays: Any, fit: Any = None, *,
                          "use the parametric camera")
     arr = _check_rays(rays)
     h, w = arr.shape[:2]
+    if net_rays is not None:
+        net, pads = ray_grid.check_net_map(net_rays, paddings, h, w, "exact camera rig")
+        pixels = net_map_pixels(net)
+        # The map, its placement and the frame size decide every ray: the name's digest covers all.
+        digest_src = pixels.tobytes() + np.array(pads + (w, h), np.int64).tobytes()
+    else:
+        pixels = ray_map_pixels(arr)
+        pads = None
+        digest_src = pixels.tobytes()
     base = name or camera_data.name
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in base) or "camera"
-    # The file name carries a digest of the rays: two rigs of the same name (two .blend files in
+    # The file name carries a digest of the map: two rigs of the same name (two .blend files in
     # one folder, or a rebuild) never overwrite each other's map.
-    digest = hashlib.sha1(np.ascontiguousarray(arr, dtype=np.float32).tobytes()).hexdigest()[:10]
+    digest = hashlib.sha1(digest_src).hexdigest()[:10]
     path = os.path.join(os.fspath(directory) if directory else _default_directory(),
                         f"{safe}_rays_{digest}.exr")
     import bpy
     old = bpy.data.images.get(camera_data.get("unik3d_ray_map_image", ""))
     if old is not None and old.users <= int(old.use_fake_user):  # rebuilding: drop the old map
         bpy.data.images.remove(old)
-    image = write_ray_map(arr, path, pack=pack, name=f"{base} rays")
+    image = write_ray_map(arr, path, pack=pack, name=f"{base} rays", pixels=pixels)
     # Only named in a custom property, the map has no real user: without a fake user Blender
     # would drop it (packed copy and all) when the file is saved.
     image.use_fake_user = True
     if fit is not None:
         camera_data["unik3d_parametric"] = json.dumps(fit.to_dict())
     camera_data["unik3d_ray_map_image"] = image.name
-    camera_data["unik3d_ray_map_resolution"] = [w, h]
+    camera_data["unik3d_ray_map_resolution"] = [w, h]     # the frame it renders (photo size)
+    if pads is not None:
+        camera_data["unik3d_ray_map_layout"] = NETWORK
+        camera_data["unik3d_ray_map_paddings"] = list(pads)
+    else:
+        for key in ("unik3d_ray_map_layout", "unik3d_ray_map_paddings"):
+            if key in camera_data:
+                del camera_data[key]
     use_exact(camera_data)
     return camera_data
+
+
+def shader_parameters(camera_data: Any, image: Any) -> dict[str, Any]:
+    """The OSL parameters that place the camera's map in the frame (see ray_map_camera.osl)."""
+    if camera_data.get("unik3d_ray_map_layout") != NETWORK:
+        return {"bilinear": 0, "map_width": 1, "map_height": 1, "scale_x": 1.0, "offset_x": 0.0,
+                "scale_y": 1.0, "offset_y": 0.0}
+    w, h = (int(v) for v in camera_data["unik3d_ray_map_resolution"])
+    pads = tuple(int(v) for v in camera_data["unik3d_ray_map_paddings"])
+    hp, wp = ray_grid.padded_size(h, w, pads)
+    return {"bilinear": 1, "map_width": int(image.size[0]), "map_height": int(image.size[1]),
+            "scale_x": w / wp, "offset_x": pads[0] / wp, "scale_y": h / hp, "offset_y": pads[2] / hp}
 
 
 def use_exact(camera_data: Any) -> Any:
@@ -208,8 +269,7 @@ def use_exact(camera_data: Any) -> Any:
     import bpy
     if not compat.HAS_CUSTOM_CAMERA:
         raise AddonError("exact camera rig needs Blender 4.5 or newer")
-    image_name = camera_data.get("unik3d_ray_map_image")
-    image = bpy.data.images.get(image_name) if image_name else None
+    image = map_image(camera_data)
     if image is None:
         raise AddonError(f"camera {camera_data.name!r} has no UniK3D ray map (build_exact_rig first)")
     path = ensure_ray_map_file(image)
@@ -219,7 +279,10 @@ def use_exact(camera_data: Any) -> Any:
     # No shift/sensor games: the ray map covers the frame exactly.
     camera_data.shift_x = camera_data.shift_y = 0.0
     _compile(camera_data)
-    camera_data.cycles_custom["ray_map"] = path
+    params = camera_data.cycles_custom
+    params["ray_map"] = path
+    for key, value in shader_parameters(camera_data, image).items():
+        params[key] = value
     camera_data["unik3d_exact_rig"] = True
     camera_data.update_tag()
     return camera_data
@@ -227,7 +290,6 @@ def use_exact(camera_data: Any) -> Any:
 
 def use_parametric(camera_data: Any) -> Any:
     """Switch a rig camera back to the stored parametric fit (works in EEVEE and Blender 4.2)."""
-    from .camera_fit import CameraFit
     stored = camera_data.get("unik3d_parametric")
     if not stored:
         raise AddonError(f"camera {camera_data.name!r} has no stored parametric fit")
@@ -250,27 +312,6 @@ def ensure_ray_map_file(image: Any) -> str:
         image.filepath_raw = target
         path = target
     return os.path.abspath(path)
-
-
-def rig_rays(camera_data: Any, width: int, height: int) -> np.ndarray:
-    """(H, W, 3) rays of a rig camera from its ray map (nearest pixel, as the shader looks up)."""
-    import bpy
-    image_name = camera_data.get("unik3d_ray_map_image")
-    image = bpy.data.images.get(image_name) if image_name else None
-    if image is None:
-        raise AddonError(f"camera {camera_data.name!r} is CUSTOM but not a UniK3D ray-map rig; "
-                         "its rays are only known by rendering (lens.render_rays)")
-    w0, h0 = image.size
-    px = np.empty(w0 * h0 * 4, dtype=np.float32)
-    image.pixels.foreach_get(px)
-    px = px.reshape(h0, w0, 4)[::-1].astype(np.float64)
-    # Pixel centres of the requested grid → nearest texel, like the shader's "closest" lookup.
-    cols = np.minimum(((np.arange(width) + 0.5) / width * w0).astype(int), w0 - 1)
-    rows = np.minimum(((np.arange(height) + 0.5) / height * h0).astype(int), h0 - 1)
-    sub = px[rows][:, cols]
-    rays = sub[..., :3].copy()
-    rays[sub[..., 3] < 0.5] = np.nan
-    return rays
 
 
 def refresh_rigs() -> int:

@@ -13,9 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import AddonError
+from .ray_grid import check_net_map
 
-# Keys a worker .npz must hold; the rest (image, intrinsics, sh_coeffs, net_hw) are optional so
-# that a prediction made from rays alone, or by another tool, still builds.
+# Keys a worker .npz must hold; the rest (image, intrinsics, sh_coeffs, net_hw, net_rays,
+# paddings) are optional so that a prediction made from rays alone, by another tool or by an
+# older worker, still builds. Without net_rays the exact rig stores the full-size rays instead.
 _REQUIRED = ("points", "rays", "distance")
 
 
@@ -29,6 +31,8 @@ class Prediction:
     image: np.ndarray | None = None       # (H,W,3) uint8 RGB as the model saw it (EXIF-rotated)
     intrinsics: np.ndarray | None = None  # (4,) hFoV, vFoV (radians), cx, cy at network resolution
     sh_coeffs: np.ndarray | None = None   # (15,3)
+    net_rays: np.ndarray | None = None    # (Hn,Wn,3) float32 rays on the network grid …
+    paddings: tuple[int, int, int, int] | None = None  # … and the input's (left, right, top, bottom)
     source: str = ""                      # where it came from (for messages and custom properties)
 
     def __post_init__(self) -> None:
@@ -56,6 +60,10 @@ class Prediction:
             self.image = np.ascontiguousarray(img[:, :, :3])
         if self.intrinsics is not None:
             self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64).reshape(-1)
+        if (self.net_rays is None) != (self.paddings is None):
+            raise AddonError(f"{where}: net_rays and paddings come together (one is missing)")
+        if self.net_rays is not None:
+            self.net_rays, self.paddings = check_net_map(self.net_rays, self.paddings, h, w, where)
 
     @property
     def height(self) -> int:
@@ -80,8 +88,11 @@ class Prediction:
 
     @classmethod
     def from_rays(cls, rays: np.ndarray, distance: np.ndarray, *, image: np.ndarray | None = None,
-                  confidence: np.ndarray | None = None, source: str = "") -> "Prediction":
-        """A prediction from unit rays and radial distances (what tests and other tools use)."""
+                  confidence: np.ndarray | None = None, source: str = "",
+                  net_rays: np.ndarray | None = None,
+                  paddings: tuple[int, int, int, int] | None = None) -> "Prediction":
+        """A prediction from unit rays and radial distances (what tests and other tools use);
+        `net_rays` + `paddings`: the network-grid rays `rays` were resized from, if any."""
         rays = np.asarray(rays, dtype=np.float32)
         distance = np.asarray(distance, dtype=np.float32)
         norm = np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -91,7 +102,8 @@ class Prediction:
         if confidence is None:
             confidence = np.zeros(distance.shape, np.float32)
         return cls(points=points, rays=rays, distance=distance, depth=points[..., 2],
-                   confidence=confidence, image=image, source=source)
+                   confidence=confidence, image=image, source=source, net_rays=net_rays,
+                   paddings=paddings)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Prediction":
@@ -118,6 +130,8 @@ class Prediction:
             image=arrays.get("image"),
             intrinsics=arrays.get("intrinsics"),
             sh_coeffs=arrays.get("sh_coeffs"),
+            net_rays=arrays.get("net_rays"),
+            paddings=arrays.get("paddings"),
             source=path,
         )
 
@@ -125,8 +139,8 @@ class Prediction:
         """Write the same layout `Prediction.load` reads (and the worker writes)."""
         arrays = {"points": self.points, "rays": self.rays, "distance": self.distance,
                   "depth": self.depth, "confidence": self.confidence}
-        for key in ("image", "intrinsics", "sh_coeffs"):
+        for key in ("image", "intrinsics", "sh_coeffs", "net_rays", "paddings"):
             value = getattr(self, key)
             if value is not None:
-                arrays[key] = value
+                arrays[key] = np.asarray(value)
         np.savez(path, **arrays)

@@ -19,14 +19,13 @@ import numpy as np
 import bpy
 from mathutils import Euler
 
-from . import compat
+from . import compat, osl_rig
+from .camera_fit import CameraFit, fit_camera
+from .camera_json import write_camera_json  # noqa: F401  (public here: a rig camera → official JSON)
 from .errors import AddonError
 from .prediction import Prediction
 
 RIG_ROTATION = (math.pi / 2.0, 0.0, 0.0)
-# What users say → what osl_rig.setup_camera takes.
-EXACT_RIG_CHOICES = {"auto": "AUTO", "always": "EXACT", "exact": "EXACT",
-                     "never": "PARAMETRIC", "parametric": "PARAMETRIC"}
 
 
 _SESSION_RAY_MAPS: list[str] = []
@@ -44,14 +43,14 @@ def ray_map_directory() -> str | None:
 
 
 def check_exact_rig(value: Any) -> str:
-    """"auto" / "always" / "never" (any case; "exact"/"parametric" too) → AUTO / EXACT / PARAMETRIC.
+    """"auto" / "always" / "never" (any case) → one of `osl_rig.EXACT_MODES` (AUTO, ALWAYS, NEVER).
 
     Refuses "always" on a Blender without CUSTOM cameras (< 4.5) here, before anything is built;
     "auto" then quietly stays parametric."""
-    mode = EXACT_RIG_CHOICES.get(str(value).strip().lower()) if isinstance(value, str) else None
-    if mode is None:
+    mode = str(value).strip().upper() if isinstance(value, str) else None
+    if mode not in osl_rig.EXACT_MODES:
         raise AddonError(f"exact rig must be auto, always or never, got {value!r}")
-    if mode == "EXACT" and not compat.HAS_CUSTOM_CAMERA:
+    if mode == "ALWAYS" and not compat.HAS_CUSTOM_CAMERA:
         raise AddonError("the exact camera rig needs Blender 4.5 or newer (custom OSL cameras); "
                          f"this is {bpy.app.version_string}: use exact rig auto or never")
     return mode
@@ -98,13 +97,10 @@ def build_camera(pred: Prediction, name: str, image: bpy.types.Image | None, cre
     `exact_rig` (see `check_exact_rig`) decides whether it becomes the exact OSL rig; its ray map
     goes to `directory` (default: `ray_map_directory()`) and is packed. A caller's stand-in `fit` that is not a `CameraFit` (only `apply`) is applied as it
     is: without a stored parametric fit there is nothing to fall back to, so no exact rig."""
-    from . import osl_rig
-    from .camera_fit import CameraFit
     mode = check_exact_rig(exact_rig)
     if fit is None:
-        from .camera_fit import fit_camera
         fit = fit_camera(pred.rays)
-    if directory is None and mode != "PARAMETRIC":
+    if directory is None and mode != "NEVER":
         directory = ray_map_directory()
     data = bpy.data.cameras.new(name)
     created.append(data)
@@ -112,7 +108,8 @@ def build_camera(pred: Prediction, name: str, image: bpy.types.Image | None, cre
     try:
         if isinstance(fit, CameraFit):
             fit, exact = osl_rig.setup_camera(data, pred.rays, fit, exact=mode, directory=directory,
-                                              pack=True)
+                                              pack=True, net_rays=pred.net_rays,
+                                              paddings=pred.paddings)
         else:
             fit.apply(data)
             exact = False
@@ -158,7 +155,6 @@ def _rig_camera(obj: Any) -> bpy.types.Object:
 
 def set_exact_rig(obj: Any, exact: bool) -> bpy.types.Object:
     """Switch a UniK3D camera object to its exact OSL rig (`exact`) or back to the parametric fit."""
-    from . import osl_rig
     obj = _rig_camera(obj)
     if exact:
         if not compat.HAS_CUSTOM_CAMERA:
@@ -172,38 +168,6 @@ def set_exact_rig(obj: Any, exact: bool) -> bpy.types.Object:
         osl_rig.use_parametric(obj.data)
     obj["unik3d_exact_rig"] = bool(obj.data.get("unik3d_exact_rig", False))
     return obj
-
-
-def rig_resolution(obj: Any) -> tuple[int, int]:
-    """(W, H) the camera was fitted at (the photo's size)."""
-    import json
-    stored = _rig_camera(obj).data.get("unik3d_parametric")
-    w, h = json.loads(stored)["resolution"]
-    return int(w), int(h)
-
-
-def write_camera_json(obj: Any, path: str | os.PathLike) -> float:
-    """Write a UniK3D camera as the official `{"name", "params"}` JSON at the photo's size, atomically
-    (a temporary name renamed at the end). Returns the export's worst angular error in degrees."""
-    from . import camera_json
-    obj = _rig_camera(obj)
-    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
-    if os.path.isdir(path):
-        raise AddonError(f"{path}: the camera JSON target is a directory")
-    folder = os.path.dirname(path)
-    if not os.path.isdir(folder):
-        raise AddonError(f"{path}: folder {folder} does not exist")
-    w, h = rig_resolution(obj)
-    tmp = f"{path}.part{os.getpid()}"
-    try:
-        err = camera_json.write_camera_json(obj.data, tmp, w, h)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise AddonError(f"{path}: cannot write the camera JSON ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return err
 
 
 def build_ray_fan(pred: Prediction, name: str, rig_obj: bpy.types.Object, coll: bpy.types.Collection,
