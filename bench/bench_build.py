@@ -1,7 +1,15 @@
-"""Speed of the add-on's own work, printed (no asserts; goals from issue 3).
+"""Speed of the add-on's own work and the size of what it writes, printed (no asserts).
 
-1. Building a 1000×1000 mesh plus a 1 M-point cloud from a prediction (goal ≤ 0.5 s).
-2. The overhead of the whole pipeline over model time for a 1 MP image (goal ≤ 10 %): wall time of
+1. `--sizes` (default 1mp,12mp): a photo of 1155×866 and 4000×3000 (a phone's 12 MP) built with
+   the default outputs and density, as after the network: the prediction comes from known rays
+   (a lens no parametric camera reproduces, so the exact rig is built) on the network grid,
+   resized to the photo's size the official way (`ray_grid.upsample_rays`, checked against
+   `model.preprocess` in tests), saved as the worker's .npz; the photo is a JPEG packed as the
+   file. Prints the time per stage after the network (npz read, camera fit, mesh and cloud
+   arrays, Blender data) and the saved .blend's size, the part of it each datablock takes.
+   Goals: ≤ 1.5 s after the network for 12 MP, ≤ 0.3 s per million vertices + points, ≤ 60 MB.
+2. Building a 1000×1000 mesh plus a 1 M-point cloud from a prediction (goal ≤ 0.5 s).
+3. The overhead of the whole pipeline over model time for a 1 MP image (goal ≤ 10 %): wall time of
    a `ReconstructJob` (worker start excluded, weights already loaded) minus the model time, over
    the model time. The model time is measured alone, by a bare predict request to the same worker
    just before (its "network" stage: preprocessing, network, upsampling), so that Blender work
@@ -10,7 +18,8 @@
    W, else fixture weights made from ../shared/unik3d (skipped with a note when neither is
    available).
 
-Run: python bench/bench_build.py [--weights W | --arch vits|vitb|vitl] [--skip-pipeline] [--runs N]
+Run: python bench/bench_build.py [--sizes 1mp,12mp] [--weights W | --arch vits|vitb|vitl]
+     [--skip-pipeline] [--skip-build] [--runs N]
 """
 from __future__ import annotations
 
@@ -29,7 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
 
-from unik3d_blender import mesh, points, reconstruct  # noqa: E402
+from unik3d_blender import camera_fit, mesh, points, ray_grid, reconstruct  # noqa: E402
+from unik3d_blender.prebuild import prebuild  # noqa: E402
 from unik3d_blender.prediction import Prediction  # noqa: E402
 from fixture import fixture_weights  # noqa: E402  (bench/fixture.py, beside this script)
 
@@ -41,6 +51,119 @@ def synthetic(h: int, w: int) -> Prediction:
     dist = 2.0 + np.sin(u / 50.0) + (u > w / 2)          # smooth, with a depth jump
     img = np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8)
     return Prediction.from_rays(rays, dist, image=img)
+
+
+SIZES = {"1mp": (866, 1155), "12mp": (3000, 4000)}
+
+
+def network_plan(h: int, w: int, level: int = 9) -> tuple[tuple[int, int, int, int], tuple[int, int]]:
+    """Paddings and network size the official preprocessing gives a photo (model/preprocess.py's
+    arithmetic with the ViT defaults, repeated here so that this bench never imports torch)."""
+    ratio = w / h
+    target = min(2.5, max(0.5, ratio))
+    pads = (0, 0, 0, 0)
+    hp, wp = h, w
+    if ratio > target:
+        hp = round(w / target)
+        top = (hp - h) // 2
+        pads = (0, 0, top, hp - h - top)
+    elif ratio < target:
+        wp = round(h * target)
+        left = (wp - w) // 2
+        pads = (left, wp - w - left, 0, 0)
+    lo, hi = 200_000 + level * 40_000, 200_000 + (level + 1) * 40_000
+    f = (min(hi, max(lo, hp * wp)) / (hp * wp)) ** 0.5
+    return pads, (math.ceil(round(hp * f) / 14) * 14, math.ceil(round(wp * f) / 14) * 14)
+
+
+def lens_prediction(h: int, w: int, folder: Path) -> tuple[Path, Path]:
+    """(npz, jpeg) of a photo of h × w: network-grid rays of a 70° lens with a lopsided warp no
+    Blender camera follows, resized to full size the official way; smooth distances with a jump."""
+    from PIL import Image
+    pads, (hn, wn) = network_plan(h, w)
+    hp, wp = ray_grid.padded_size(h, w, pads)
+    u, v = np.meshgrid((np.arange(wn) + 0.5) / wn * wp, (np.arange(hn) + 0.5) / hn * hp)
+    f = wp / (2 * math.tan(math.radians(35)))
+    x, y = (u - wp / 2) / f, (v - hp / 2) / f
+    net = np.stack([x * (1 + 0.08 * (x * x + y * y) + 0.03 * x), y, np.ones_like(x)], -1)
+    net = (net / np.linalg.norm(net, axis=-1, keepdims=True)).astype(np.float32)
+    rays = ray_grid.upsample_rays(net, pads, h, w)
+    cols = np.arange(w, dtype=np.float32)[None, :]
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    dist = (2.0 + 0.3 * np.sin(cols / (w / 20)) + 0.2 * rows / h + (cols > w / 2)).astype(np.float32)
+    photo = Image.open(ROOT / "samples" / "room.jpg").convert("RGB").resize((w, h), Image.BICUBIC)
+    jpeg = folder / f"photo_{w}x{h}.jpg"
+    photo.save(jpeg, quality=90)
+    pred = Prediction.from_rays(rays, dist, image=np.asarray(photo), net_rays=net, paddings=pads)
+    npz = folder / f"pred_{w}x{h}.npz"
+    pred.save(npz)
+    return npz, jpeg
+
+
+def _blend_parts() -> dict[str, int]:
+    """Bytes each big datablock puts into the saved file (packed files, mesh and cloud data)."""
+    parts: dict[str, int] = {}
+    for img in bpy.data.images:
+        if img.packed_file is not None:
+            parts[f"image {img.name!r}"] = img.packed_file.size
+    return parts
+
+
+def bench_sizes(names: list[str], folder: Path) -> None:
+    for key in names:
+        h, w = SIZES[key]
+        npz, jpeg = lens_prediction(h, w, folder)
+        bpy.ops.wm.read_homefile(use_empty=True)
+        t0 = time.perf_counter()
+        pred = Prediction.load(npz)
+        t_load = time.perf_counter() - t0
+        # Alone (inside the build the three run side by side in threads).
+        t0 = time.perf_counter()
+        fit = camera_fit.fit_camera(pred.rays)
+        t_fit = time.perf_counter() - t0
+        m_step, p_step = mesh.auto_step(h, w), points.auto_step(h, w)
+        t0 = time.perf_counter()
+        mesh.grid_geometry(pred, m_step, False)
+        t_mesh = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        points.cloud_arrays(pred, p_step, False)
+        t_cloud = time.perf_counter() - t0
+        # What the job builds while the network runs (prebuild.py), then the build after it.
+        t0 = time.perf_counter()
+        pre = prebuild(pred.image, "bench", reconstruct.OUTPUTS, image_file=str(jpeg))
+        t_pre = time.perf_counter() - t0
+        stamps: dict[str, float] = {}
+
+        def progress(stage: str, fraction: float) -> None:
+            stamps[f"{stage}:{fraction:g}"] = time.perf_counter()
+
+        t0 = time.perf_counter()
+        made = reconstruct.build_from_prediction(pred, "bench", reconstruct.OUTPUTS, prebuilt=pre,
+                                                 progress=progress, ray_map_dir=folder / key)
+        t_build = time.perf_counter() - t0
+        blend = folder / f"{key}.blend"
+        t0 = time.perf_counter()
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+        t_save = time.perf_counter() - t0
+        size = blend.stat().st_size
+        nv = len(made["mesh"].data.vertices)
+        npts = len(made["points"].data.points) if hasattr(made["points"].data, "points") else 0
+        after = t_load + t_build
+        print(f"{key}: {w}x{h} photo ({jpeg.stat().st_size / 1e6:.1f} MB JPEG), network grid "
+              f"{pred.net_rays.shape[1]}x{pred.net_rays.shape[0]}, mesh step {m_step} ({nv:,} vertices), "
+              f"points step {p_step} ({npts:,} points), camera {fit.kind} off by {fit.residual_deg:.3f}° "
+              f"-> exact rig {bool(made['camera']['unik3d_exact_rig'])}")
+        print(f"  after the network: npz read {t_load:.2f} s + build {t_build:.2f} s = {after:.2f} s; "
+              f"{after / ((nv + npts) / 1e6):.2f} s per million vertices + points")
+        blender = stamps["build:1"] - stamps["build:0"]
+        print(f"  build stages: numpy (fit + mesh + cloud arrays in threads) {t_build - blender:.2f} s, "
+              f"Blender data {blender:.2f} s (camera + rig {stamps['build:0.2'] - stamps['build:0']:.2f}, "
+              f"points {stamps['build:0.6'] - stamps['build:0.2']:.2f}, "
+              f"mesh {stamps['build:1'] - stamps['build:0.6']:.2f})")
+        print(f"  alone: camera fit {t_fit:.2f} s, mesh arrays {t_mesh:.2f} s, cloud arrays {t_cloud:.2f} s; "
+              f"prebuild while the network runs {t_pre:.2f} s (not counted)")
+        parts = ", ".join(f"{k} {v / 1e6:.1f} MB" for k, v in _blend_parts().items())
+        print(f"  .blend {size / 1e6:.1f} MB (saved in {t_save:.2f} s); packed: {parts}")
 
 
 class _Fit:
@@ -171,12 +294,22 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", default=None)
     ap.add_argument("--resolution-level", type=int, default=9)
+    ap.add_argument("--sizes", default="1mp,12mp",
+                    help="photo sizes for the stage/size figures (1mp, 12mp; empty: none)")
     ap.add_argument("--skip-pipeline", action="store_true")
     ap.add_argument("--skip-build", action="store_true")
     ap.add_argument("--runs", type=int, default=2, help="timed 1 MP pipeline runs")
     ap.add_argument("--arch", default="vits", choices=("vits", "vitb", "vitl"),
                     help="fixture weights' architecture when no --weights (the model time grows with it)")
     a = ap.parse_args()
+    sizes = [k for k in a.sizes.split(",") if k]
+    if sizes:
+        import shutil
+        tmp = Path(tempfile.mkdtemp(prefix="unik3d_bench_sizes_"))
+        try:
+            bench_sizes(sizes, tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     if not a.skip_build:
         bench_build()
     if not a.skip_pipeline:
