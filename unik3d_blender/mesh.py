@@ -23,11 +23,14 @@ from .prediction import Prediction
 
 DEFAULT_MAX_STRETCH = 10.0
 CV_TO_LOCAL = np.array([1.0, -1.0, -1.0], np.float32)
-MAX_AUTO_VERTICES = 1_100_000
+# Default density: the finest step under this many vertices. A grid vertex costs ~70 bytes of
+# .blend (position, two triangles' corners, edges, UVs, attributes), so a 12 MP photo at step 5
+# (~0.48 M vertices) keeps its .blend near 50 MB with the cloud and the exact rig.
+MAX_AUTO_VERTICES = 600_000
 
 
 def auto_step(height: int, width: int, max_vertices: int = MAX_AUTO_VERTICES) -> int:
-    """Smallest pixel step that keeps the grid under `max_vertices` (1 up to ~1 MP); the point
+    """Smallest pixel step that keeps the grid under `max_vertices` (1 up to ~0.6 MP); the point
     cloud uses it with its own limit."""
     step = 1
     while ((height - 1) // step + 2) * ((width - 1) // step + 2) > max_vertices:

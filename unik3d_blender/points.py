@@ -1,8 +1,7 @@
 """Point cloud: one point per sampled pixel with a finite prediction.
 
 Attributes: `Color` (linear float RGBA from the source image; capitalised because Cycles does not
-read a point-cloud attribute named lowercase `color`, checked with bpy 5.0.1), `confidence`,
-`distance`, and
+read a point-cloud attribute named lowercase `color`, checked with bpy 5.0.1), `confidence`, and
 `radius` = half the pixel's footprint diagonal, ρ · θ · step / √2 (θ = angle between neighbouring
 pixels' rays), i.e. the disc that just covers the pixel, so the cloud renders without holes.
 
@@ -24,13 +23,44 @@ from .materials import srgb_to_linear
 from .prediction import Prediction
 
 
-MAX_AUTO_POINTS = 2_100_000
+# Default density: the finest step under this many points (a 1 MP photo keeps every pixel, a
+# 12 MP one every 4th: ~0.75 M points, ~12 MB of the .blend).
+MAX_AUTO_POINTS = 1_100_000
 COLOR_ATTRIBUTE = "Color"
 
 
 def auto_step(height: int, width: int, max_points: int = MAX_AUTO_POINTS) -> int:
     """Smallest pixel step that keeps the cloud under `max_points` (1 up to ~2 MP)."""
     return mesh_auto_step(height, width, max_points)
+
+
+def pixel_angle_at(rays: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """`pixel_angle(rays)[rows][:, cols]`, the same numbers, computed at the sampled pixels only
+    (a 12 MP photo's cloud samples every 4th pixel: no full-size intermediates)."""
+    h, w = rays.shape[:2]
+    rows = np.asarray(rows, np.int64)
+    cols = np.asarray(cols, np.int64)
+    centre = rays[rows[:, None], cols[None, :]]
+    total = np.zeros(centre.shape[:2], np.float32)
+    count = np.zeros(centre.shape[:2], np.float32)
+    # Same order of the sums as pixel_angle: right, left, down, up neighbour.
+    shifts = ((rows, cols + 1, (slice(None), cols + 1 < w)), (rows, cols - 1, (slice(None), cols - 1 >= 0)),
+              (rows + 1, cols, (rows + 1 < h, slice(None))), (rows - 1, cols, (rows - 1 >= 0, slice(None))))
+    with np.errstate(invalid="ignore"):
+        for r, c, (keep_r, keep_c) in shifts:
+            kr = np.ones(len(rows), bool) if isinstance(keep_r, slice) else keep_r
+            kc = np.ones(len(cols), bool) if isinstance(keep_c, slice) else keep_c
+            if not kr.any() or not kc.any():
+                continue
+            sub = np.ix_(np.flatnonzero(kr), np.flatnonzero(kc))
+            d = centre[sub] - rays[r[kr][:, None], c[kc][None, :]]
+            chord = np.sqrt(np.einsum("...i,...i->...", d, d))
+            ok = np.isfinite(chord)
+            total[sub] += np.where(ok, chord, np.float32(0))
+            count[sub] += ok
+        mean_chord = total / np.maximum(count, np.float32(1))
+        angle = 2.0 * np.arcsin(np.minimum(mean_chord * np.float32(0.5), np.float32(1)))
+    return np.where(count > 0, angle, np.float32(1e-3)).astype(np.float32, copy=False)
 
 
 def pixel_angle(rays: np.ndarray) -> np.ndarray:
@@ -59,13 +89,13 @@ def pixel_angle(rays: np.ndarray) -> np.ndarray:
 
 
 def cloud_arrays(pred: Prediction, step: int = 1, colors: bool = True) -> dict[str, np.ndarray]:
-    """Positions (camera-local), colour, radius, confidence, distance and pixel of every point.
+    """Positions (camera-local), colour, radius, confidence and pixel of every point.
     `full_grid`: every grid pixel made a point (the usual case). `colors=False` leaves the
     colours out of a full grid (a `prebuilt_cloud` already has them)."""
     rows, cols = sample_indices(pred.height, step), sample_indices(pred.width, step)
     P = _subsample(pred.points, rows, cols, step)
     D = _subsample(pred.distance, rows, cols, step)
-    angle = _subsample(pixel_angle(pred.rays), rows, cols, step)
+    angle = pixel_angle(pred.rays) if step == 1 else pixel_angle_at(pred.rays, rows, cols)
     radius_grid = D * angle * np.float32(step / math.sqrt(2.0))
     valid = finite_mask(P, None, D) & np.isfinite(radius_grid)
     gh, gw = len(rows), len(cols)
@@ -92,7 +122,6 @@ def cloud_arrays(pred: Prediction, step: int = 1, colors: bool = True) -> dict[s
         "color": color,
         "radius": np.ascontiguousarray(pick(radius_grid), np.float32),
         "confidence": np.ascontiguousarray(pick(_subsample(pred.confidence, rows, cols, step)), np.float32),
-        "distance": np.ascontiguousarray(pick(D), np.float32),
         "rows": r, "cols": c,
     }
 
@@ -170,22 +199,22 @@ def prebuilt_cloud(name: str, image: np.ndarray, step: int, created: list) -> bp
 
 
 def fill_cloud(data, arrays: dict[str, np.ndarray]) -> None:
-    """Positions, radius, confidence and distance into a cloud (PointCloud, or the 4.2 vertex mesh)."""
+    """Positions, radius and confidence into a cloud (PointCloud, or the 4.2 vertex mesh). No
+    `distance`: it is the length of the position, and nothing reads it."""
     set_attribute(data, "position", "FLOAT_VECTOR", "POINT", arrays["positions"], "vector")
     set_attribute(data, "radius", "FLOAT", "POINT", arrays["radius"])
     set_attribute(data, "confidence", "FLOAT", "POINT", arrays["confidence"])
-    set_attribute(data, "distance", "FLOAT", "POINT", arrays["distance"])
     data.update_tag()
 
 
 def _new_cloud_object(name: str, n: int, color: np.ndarray, step: int, created: list) -> bpy.types.Object:
     """A cloud object of n points at the origin with their colours (and zero radius, confidence
-    and distance, so that every attribute exists before a conversion)."""
+    so that every attribute exists before a conversion)."""
     mesh = bpy.data.meshes.new(name)
     created.append(mesh)
     mesh.vertices.add(n)
     set_attribute(mesh, COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT", color, "color")
-    for attr in ("radius", "confidence", "distance"):
+    for attr in ("radius", "confidence"):
         mesh.attributes.new(attr, "FLOAT", "POINT")
     obj = bpy.data.objects.new(name, mesh)
     created.append(obj)

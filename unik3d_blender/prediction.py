@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import zipfile
 from dataclasses import dataclass
 
@@ -19,6 +20,40 @@ from .ray_grid import check_net_map
 # paddings) are optional so that a prediction made from rays alone, by another tool or by an
 # older worker, still builds. Without net_rays the exact rig stores the full-size rays instead.
 _REQUIRED = ("points", "rays", "distance")
+
+
+def read_npz(path: str) -> dict[str, np.ndarray]:
+    """The arrays of an .npz. Stored (uncompressed) members, as the worker writes them, are read
+    straight from the file into their arrays: `np.load` goes through zipfile in small chunks with
+    a CRC over every byte, twice the time for a 12 MP prediction. Compressed members go the usual
+    way. Pickled (object) arrays are refused, as with `allow_pickle=False`."""
+    arrays: dict[str, np.ndarray] = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        for info in zf.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            if info.compress_type != zipfile.ZIP_STORED:
+                with zf.open(info) as member:
+                    arrays[key] = np.lib.format.read_array(member, allow_pickle=False)
+                continue
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if len(local) != 30 or local[:4] != b"PK\x03\x04":
+                raise ValueError(f"member {info.filename} has no local header")
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            fh.seek(info.header_offset + 30 + name_len + extra_len)
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            if dtype.hasobject:
+                raise ValueError(f"{key} holds Python objects")
+            count = math.prod(shape)
+            arr = np.fromfile(fh, dtype=dtype, count=count)
+            if arr.size != count:
+                raise ValueError(f"{key} is truncated")
+            arrays[key] = arr.reshape(shape, order="F" if fortran else "C")
+    return arrays
 
 
 @dataclass
@@ -112,9 +147,8 @@ class Prediction:
         if not os.path.isfile(path):
             raise AddonError(f"{path}: prediction file not found")
         try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            arrays = read_npz(path)
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, struct.error) as exc:
             raise AddonError(f"{path}: not a readable prediction .npz ({exc})") from None
         missing = [k for k in _REQUIRED if k not in arrays]
         if missing:

@@ -70,7 +70,7 @@ def _reconstruct_props(owner_is_operator: bool) -> dict:
                                               "reproduces every predicted ray"),
         "mesh_step": IntProperty(name="Mesh Step", min=0, max=64, default=0,
                                  description="Pixels between mesh vertices: 1 is full density, "
-                                             "0 picks the finest step under about a million vertices"),
+                                             "0 picks the finest step under 0.6 million vertices"),
     }
 
 
