@@ -412,7 +412,8 @@ def cloud_arrays(obj) -> dict:
     c = obj.data
     return {"position": _attr(c, "position", "vector"), "radius": _attr(c, "radius"),
             "color": _attr(c, "Color", "color"), "confidence": _attr(c, "confidence"),
-            "distance": _attr(c, "distance"), "materials": [x.name for x in c.materials]}
+            "attributes": sorted(a.name for a in c.attributes if not a.name.startswith(".")),
+            "materials": [x.name for x in c.materials]}
 
 
 def counts() -> dict:

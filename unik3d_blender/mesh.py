@@ -46,7 +46,7 @@ def sample_indices(n: int, step: int) -> np.ndarray:
     return idx
 
 
-def _subsample(arr: np.ndarray, rows: np.ndarray, cols: np.ndarray, step: int) -> np.ndarray:
+def subsample(arr: np.ndarray, rows: np.ndarray, cols: np.ndarray, step: int) -> np.ndarray:
     if step == 1:
         return arr
     return arr[rows[:, None], cols[None, :]]
@@ -110,9 +110,9 @@ def grid_geometry(pred: Prediction, step: int = 1, topology: bool = True) -> dic
     out (a mesh prebuilt with `topology_mesh` already has them); other grids always get theirs."""
     h, w = pred.height, pred.width
     rows, cols = sample_indices(h, step), sample_indices(w, step)
-    P = _subsample(pred.points, rows, cols, step)
-    R = _subsample(pred.rays, rows, cols, step)
-    D = _subsample(pred.distance, rows, cols, step)
+    P = subsample(pred.points, rows, cols, step)
+    R = subsample(pred.rays, rows, cols, step)
+    D = subsample(pred.distance, rows, cols, step)
     gh, gw = len(rows), len(cols)
     valid = finite_mask(P, R, D)
     all_valid = bool(valid.all())
@@ -125,13 +125,13 @@ def grid_geometry(pred: Prediction, step: int = 1, topology: bool = True) -> dic
         pix_rows = np.repeat(rows.astype(np.int32), gw)
         pix_cols = np.tile(cols.astype(np.int32), gh)
         distance = D.reshape(-1)
-        confidence = _subsample(pred.confidence, rows, cols, step).reshape(-1)
+        confidence = subsample(pred.confidence, rows, cols, step).reshape(-1)
     else:
         vertices = P[valid] * CV_TO_LOCAL
         pix_rows = np.broadcast_to(rows[:, None], (gh, gw))[valid].astype(np.int32)
         pix_cols = np.broadcast_to(cols[None, :], (gh, gw))[valid].astype(np.int32)
         distance = D[valid]
-        confidence = _subsample(pred.confidence, rows, cols, step)[valid]
+        confidence = subsample(pred.confidence, rows, cols, step)[valid]
 
     out = {"rows": pix_rows, "cols": pix_cols, "full_grid": all_valid,
            "vertices": np.ascontiguousarray(vertices, np.float32),

@@ -17,7 +17,7 @@ import numpy as np
 import bpy
 
 from . import compat
-from .mesh import CV_TO_LOCAL, _subsample, finite_mask, sample_indices, set_attribute
+from .mesh import CV_TO_LOCAL, subsample, finite_mask, sample_indices, set_attribute
 from .mesh import auto_step as mesh_auto_step
 from .materials import srgb_to_linear
 from .prediction import Prediction
@@ -40,24 +40,29 @@ def pixel_angle_at(rays: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.n
     h, w = rays.shape[:2]
     rows = np.asarray(rows, np.int64)
     cols = np.asarray(cols, np.int64)
-    centre = rays[rows[:, None], cols[None, :]]
+    # Whole rows first (contiguous copies), then the columns: much faster than 2-D gathers.
+    slab = rays[rows]
+    centre = slab[:, cols]
     total = np.zeros(centre.shape[:2], np.float32)
     count = np.zeros(centre.shape[:2], np.float32)
+    right, left = cols + 1 < w, cols >= 1
+    down, up = rows + 1 < h, rows >= 1
     # Same order of the sums as pixel_angle: right, left, down, up neighbour.
-    shifts = ((rows, cols + 1, (slice(None), cols + 1 < w)), (rows, cols - 1, (slice(None), cols - 1 >= 0)),
-              (rows + 1, cols, (rows + 1 < h, slice(None))), (rows - 1, cols, (rows - 1 >= 0, slice(None))))
+    neighbours = (
+        (np.s_[:, right], lambda: slab[:, cols[right] + 1]),
+        (np.s_[:, left], lambda: slab[:, cols[left] - 1]),
+        (np.s_[down, :], lambda: rays[rows[down] + 1][:, cols]),
+        (np.s_[up, :], lambda: rays[rows[up] - 1][:, cols]),
+    )
     with np.errstate(invalid="ignore"):
-        for r, c, (keep_r, keep_c) in shifts:
-            kr = np.ones(len(rows), bool) if isinstance(keep_r, slice) else keep_r
-            kc = np.ones(len(cols), bool) if isinstance(keep_c, slice) else keep_c
-            if not kr.any() or not kc.any():
+        for where, other in neighbours:
+            if centre[where].size == 0:
                 continue
-            sub = np.ix_(np.flatnonzero(kr), np.flatnonzero(kc))
-            d = centre[sub] - rays[r[kr][:, None], c[kc][None, :]]
+            d = centre[where] - other()
             chord = np.sqrt(np.einsum("...i,...i->...", d, d))
             ok = np.isfinite(chord)
-            total[sub] += np.where(ok, chord, np.float32(0))
-            count[sub] += ok
+            total[where] += np.where(ok, chord, np.float32(0))
+            count[where] += ok
         mean_chord = total / np.maximum(count, np.float32(1))
         angle = 2.0 * np.arcsin(np.minimum(mean_chord * np.float32(0.5), np.float32(1)))
     return np.where(count > 0, angle, np.float32(1e-3)).astype(np.float32, copy=False)
@@ -93,8 +98,8 @@ def cloud_arrays(pred: Prediction, step: int = 1, colors: bool = True) -> dict[s
     `full_grid`: every grid pixel made a point (the usual case). `colors=False` leaves the
     colours out of a full grid (a `prebuilt_cloud` already has them)."""
     rows, cols = sample_indices(pred.height, step), sample_indices(pred.width, step)
-    P = _subsample(pred.points, rows, cols, step)
-    D = _subsample(pred.distance, rows, cols, step)
+    P = subsample(pred.points, rows, cols, step)
+    D = subsample(pred.distance, rows, cols, step)
     angle = pixel_angle(pred.rays) if step == 1 else pixel_angle_at(pred.rays, rows, cols)
     radius_grid = D * angle * np.float32(step / math.sqrt(2.0))
     valid = finite_mask(P, None, D) & np.isfinite(radius_grid)
@@ -105,7 +110,7 @@ def cloud_arrays(pred: Prediction, step: int = 1, colors: bool = True) -> dict[s
         pick = lambda x: x.reshape(n, *x.shape[2:])  # noqa: E731
         r = np.repeat(rows.astype(np.int32), gw)
         c = np.tile(cols.astype(np.int32), gh)
-        image = None if pred.image is None else pick(_subsample(pred.image, rows, cols, step))
+        image = None if pred.image is None else pick(subsample(pred.image, rows, cols, step))
     else:
         n = int(valid.sum())
         pick = lambda x: x[valid]  # noqa: E731
@@ -121,7 +126,7 @@ def cloud_arrays(pred: Prediction, step: int = 1, colors: bool = True) -> dict[s
         "positions": np.ascontiguousarray(pick(P) * CV_TO_LOCAL, np.float32),
         "color": color,
         "radius": np.ascontiguousarray(pick(radius_grid), np.float32),
-        "confidence": np.ascontiguousarray(pick(_subsample(pred.confidence, rows, cols, step)), np.float32),
+        "confidence": np.ascontiguousarray(pick(subsample(pred.confidence, rows, cols, step)), np.float32),
         "rows": r, "cols": c,
     }
 
@@ -194,7 +199,7 @@ def prebuilt_cloud(name: str, image: np.ndarray, step: int, created: list) -> bp
     `build_points_object(prebuilt=...)`) completes it."""
     h, w = image.shape[:2]
     rows, cols = sample_indices(h, step), sample_indices(w, step)
-    pixels = _subsample(image, rows, cols, step).reshape(-1, 3)
+    pixels = subsample(image, rows, cols, step).reshape(-1, 3)
     return _new_cloud_object(name, len(pixels), point_colors(pixels, len(pixels)), int(step), created)
 
 
