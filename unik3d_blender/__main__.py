@@ -43,9 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--python", default=None, help="interpreter with torch for the worker (default: this one)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps")
     p.add_argument("--allow-network", action="store_true", help="allow downloading hub weights")
-    p.add_argument("--mesh-step", type=int, default=None, help="mesh vertex every N pixels (default: ≤ ~1 M vertices)")
+    p.add_argument("--mesh-step", type=int, default=None, help="mesh vertex every N pixels (default: the finest step under 0.6 M vertices)")
     p.add_argument("--points-step", type=int, default=None,
-                   help="one point every N pixels (default: 1 up to ~2 M points)")
+                   help="one point every N pixels (default: the finest step under 1.1 M points)")
     p.add_argument("--max-stretch", type=float, default=None, help="depth-jump threshold (default 10)")
     p.add_argument("--ply", default=None, help="also write a PLY (points if made, else the mesh; world frame)")
     p.add_argument("--glb", default=None, help="also write a binary glTF (camera-local, Y up)")
