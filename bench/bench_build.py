@@ -110,6 +110,11 @@ def _blend_parts() -> dict[str, int]:
 
 
 def bench_sizes(names: list[str], folder: Path) -> None:
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f} (wall times inflate when loaded)")
     for key in names:
         h, w = SIZES[key]
         npz, jpeg = lens_prediction(h, w, folder)

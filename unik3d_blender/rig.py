@@ -116,11 +116,13 @@ def build_camera(pred: Prediction, name: str, image: bpy.types.Image | None, cre
     finally:
         # The ray-map image (and shader text) are this build's too: removed again on failure.
         created.extend(img for img in bpy.data.images if img not in before)
-    # Clipping that fits the scene: the nearest/farthest finite distances with some margin.
-    finite = pred.distance[np.isfinite(pred.distance) & (pred.distance > 0)]
-    if finite.size:
-        data.clip_start = float(max(1e-3, min(0.1, 0.5 * float(finite.min()))))
-        data.clip_end = float(max(100.0, 4.0 * float(finite.max())))
+    # Clipping that fits the scene: the nearest/farthest finite distances with some margin
+    # (reduced in place: no full-size copy of the distances).
+    d = pred.distance
+    ok = (d > 0) & (d < np.inf)
+    if ok.any():
+        data.clip_start = float(max(1e-3, min(0.1, 0.5 * float(np.min(d, where=ok, initial=np.inf)))))
+        data.clip_end = float(max(100.0, 4.0 * float(np.max(d, where=ok, initial=0.0))))
     if image is not None:
         bg = data.background_images.new()
         bg.image = image
