@@ -266,7 +266,6 @@ def shader_parameters(camera_data: Any, image: Any) -> dict[str, Any]:
 
 def use_exact(camera_data: Any) -> Any:
     """Switch a rig camera to its exact CUSTOM (OSL) form (Cycles, Blender ≥ 4.5)."""
-    import bpy
     if not compat.HAS_CUSTOM_CAMERA:
         raise AddonError("exact camera rig needs Blender 4.5 or newer")
     image = map_image(camera_data)
