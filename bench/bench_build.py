@@ -109,7 +109,7 @@ def _blend_parts() -> dict[str, int]:
     return parts
 
 
-def bench_sizes(names: list[str], folder: Path) -> None:
+def bench_sizes(names: list[str], folder: Path, repeats: int = 3) -> None:
     try:
         load = os.getloadavg()[0]
     except OSError:
@@ -118,34 +118,50 @@ def bench_sizes(names: list[str], folder: Path) -> None:
     for key in names:
         h, w = SIZES[key]
         npz, jpeg = lens_prediction(h, w, folder)
-        bpy.ops.wm.read_homefile(use_empty=True)
-        t0 = time.perf_counter()
-        pred = Prediction.load(npz)
-        t_load = time.perf_counter() - t0
-        # Alone (inside the build the three run side by side in threads).
-        t0 = time.perf_counter()
-        fit = camera_fit.fit_camera(pred.rays)
-        t_fit = time.perf_counter() - t0
         m_step, p_step = mesh.auto_step(h, w), points.auto_step(h, w)
-        t0 = time.perf_counter()
-        mesh.grid_geometry(pred, m_step, False)
-        t_mesh = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        points.cloud_arrays(pred, p_step, False)
-        t_cloud = time.perf_counter() - t0
-        # What the job builds while the network runs (prebuild.py), then the build after it.
-        t0 = time.perf_counter()
-        pre = prebuild(pred.image, "bench", reconstruct.OUTPUTS, image_file=str(jpeg))
-        t_pre = time.perf_counter() - t0
-        stamps: dict[str, float] = {}
+        # Best of `repeats` for every timing: the machine is shared, and the least disturbed run
+        # is the closest to what the code itself costs.
+        best: dict[str, float] = {}
 
-        def progress(stage: str, fraction: float) -> None:
-            stamps[f"{stage}:{fraction:g}"] = time.perf_counter()
+        def keep(name: str, seconds: float) -> None:
+            best[name] = min(best.get(name, math.inf), seconds)
 
-        t0 = time.perf_counter()
-        made = reconstruct.build_from_prediction(pred, "bench", reconstruct.OUTPUTS, prebuilt=pre,
-                                                 progress=progress, ray_map_dir=folder / key)
-        t_build = time.perf_counter() - t0
+        for _ in range(repeats):
+            bpy.ops.wm.read_homefile(use_empty=True)
+            t0 = time.perf_counter()
+            pred = Prediction.load(npz)
+            keep("load", time.perf_counter() - t0)
+            # Alone (inside the build the three run side by side in threads).
+            t0 = time.perf_counter()
+            fit = camera_fit.fit_camera(pred.rays)
+            keep("fit", time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            mesh.grid_geometry(pred, m_step, False)
+            keep("mesh", time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            points.cloud_arrays(pred, p_step, False)
+            keep("cloud", time.perf_counter() - t0)
+            # What the job builds while the network runs (prebuild.py), then the build after it.
+            t0 = time.perf_counter()
+            pre = prebuild(pred.image, "bench", reconstruct.OUTPUTS, image_file=str(jpeg))
+            keep("pre", time.perf_counter() - t0)
+            stamps: dict[str, float] = {}
+
+            def progress(stage: str, fraction: float) -> None:
+                stamps[f"{stage}:{fraction:g}"] = time.perf_counter()
+
+            t0, c0 = time.perf_counter(), time.process_time()
+            made = reconstruct.build_from_prediction(pred, "bench", reconstruct.OUTPUTS, prebuilt=pre,
+                                                     progress=progress, ray_map_dir=folder / key)
+            t1 = time.perf_counter()
+            if t1 - t0 < best.get("build", math.inf):
+                best["cpu"] = time.process_time() - c0
+                best["numpy"] = stamps["build:0"] - t0
+                best["camera"] = stamps["build:0.2"] - stamps["build:0"]
+                best["points"] = stamps["build:0.6"] - stamps["build:0.2"]
+                best["meshdata"] = stamps["build:1"] - stamps["build:0.6"]
+            keep("build", t1 - t0)
+        t_load, t_build = best["load"], best["build"]
         blend = folder / f"{key}.blend"
         t0 = time.perf_counter()
         bpy.ops.wm.save_as_mainfile(filepath=str(blend))
@@ -158,15 +174,14 @@ def bench_sizes(names: list[str], folder: Path) -> None:
               f"{pred.net_rays.shape[1]}x{pred.net_rays.shape[0]}, mesh step {m_step} ({nv:,} vertices), "
               f"points step {p_step} ({npts:,} points), camera {fit.kind} off by {fit.residual_deg:.3f}° "
               f"-> exact rig {bool(made['camera']['unik3d_exact_rig'])}")
-        print(f"  after the network: npz read {t_load:.2f} s + build {t_build:.2f} s = {after:.2f} s; "
+        print(f"  after the network (best of {repeats}): npz read {t_load:.2f} s + build {t_build:.2f} s "
+              f"= {after:.2f} s ({best['cpu']:.2f} s CPU in the build, all threads); "
               f"{after / ((nv + npts) / 1e6):.2f} s per million vertices + points")
-        blender = stamps["build:1"] - stamps["build:0"]
-        print(f"  build stages: numpy (fit + mesh + cloud arrays in threads) {t_build - blender:.2f} s, "
-              f"Blender data {blender:.2f} s (camera + rig {stamps['build:0.2'] - stamps['build:0']:.2f}, "
-              f"points {stamps['build:0.6'] - stamps['build:0.2']:.2f}, "
-              f"mesh {stamps['build:1'] - stamps['build:0.6']:.2f})")
-        print(f"  alone: camera fit {t_fit:.2f} s, mesh arrays {t_mesh:.2f} s, cloud arrays {t_cloud:.2f} s; "
-              f"prebuild while the network runs {t_pre:.2f} s (not counted)")
+        print(f"  build stages: numpy (fit + mesh + cloud arrays in threads) {best['numpy']:.2f} s, "
+              f"Blender data: camera + exact rig {best['camera']:.2f} s, points {best['points']:.2f} s, "
+              f"mesh {best['meshdata']:.2f} s")
+        print(f"  alone: camera fit {best['fit']:.2f} s, mesh arrays {best['mesh']:.2f} s, cloud arrays "
+              f"{best['cloud']:.2f} s; prebuild while the network runs {best['pre']:.2f} s (not counted)")
         parts = ", ".join(f"{k} {v / 1e6:.1f} MB" for k, v in _blend_parts().items())
         print(f"  .blend {size / 1e6:.1f} MB (saved in {t_save:.2f} s); packed: {parts}")
 
