@@ -136,10 +136,15 @@ def _validate(rays: Any) -> np.ndarray:
 
 
 def _valid_mask(arr: np.ndarray) -> np.ndarray:
-    """Pixels with a finite, non-zero ray (NaN/inf/zero = no ray)."""
+    """Pixels with a finite, non-zero ray (NaN/inf/zero = no ray). Computed in bands of rows, so
+    a 12 MP field needs no full-size float temporary."""
+    valid = np.empty(arr.shape[:2], bool)
+    band = max(1, (1 << 20) // max(1, arr.shape[1]))
     with np.errstate(invalid="ignore", over="ignore"):
-        sq = np.einsum("...i,...i->...", arr, arr)
-    return np.isfinite(sq) & (sq > 1e-24)
+        for r in range(0, arr.shape[0], band):
+            sq = np.einsum("...i,...i->...", arr[r:r + band], arr[r:r + band])
+            np.logical_and(np.isfinite(sq), sq > 1e-24, out=valid[r:r + band])
+    return valid
 
 
 def _subgrid(h: int, w: int, n: int) -> tuple[np.ndarray, np.ndarray]:
