@@ -171,6 +171,10 @@ class _Samples:
 def _row_extremes(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel centres of each row's first and last valid pixel."""
     h, w = valid.shape
+    if valid.all():   # the usual predicted field: no scan of the full-size mask needed
+        rows = np.arange(h)
+        u = np.concatenate([np.zeros(h), np.full(h, w - 1.0)]) + 0.5
+        return u, np.concatenate([rows, rows]) + 0.5
     any_row = valid.any(axis=1)
     first = np.argmax(valid, axis=1)
     last = w - 1 - np.argmax(valid[:, ::-1], axis=1)

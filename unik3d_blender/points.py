@@ -61,8 +61,12 @@ def pixel_angle_at(rays: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.n
             d = centre[where] - other()
             chord = np.sqrt(np.einsum("...i,...i->...", d, d))
             ok = np.isfinite(chord)
-            total[where] += np.where(ok, chord, np.float32(0))
-            count[where] += ok
+            if ok.all():    # the usual case: no masking passes
+                total[where] += chord
+                count[where] += np.float32(1)
+            else:
+                total[where] += np.where(ok, chord, np.float32(0))
+                count[where] += ok
         mean_chord = total / np.maximum(count, np.float32(1))
         angle = 2.0 * np.arcsin(np.minimum(mean_chord * np.float32(0.5), np.float32(1)))
     return np.where(count > 0, angle, np.float32(1e-3)).astype(np.float32, copy=False)
