@@ -23,11 +23,14 @@ from .prediction import Prediction
 
 DEFAULT_MAX_STRETCH = 10.0
 CV_TO_LOCAL = np.array([1.0, -1.0, -1.0], np.float32)
-MAX_AUTO_VERTICES = 1_100_000
+# Default density: the finest step under this many vertices. A grid vertex costs ~70 bytes of
+# .blend (position, two triangles' corners, edges, UVs, attributes), so a 12 MP photo at step 5
+# (~0.48 M vertices) keeps its .blend near 50 MB with the cloud and the exact rig.
+MAX_AUTO_VERTICES = 600_000
 
 
 def auto_step(height: int, width: int, max_vertices: int = MAX_AUTO_VERTICES) -> int:
-    """Smallest pixel step that keeps the grid under `max_vertices` (1 up to ~1 MP); the point
+    """Smallest pixel step that keeps the grid under `max_vertices` (1 up to ~0.6 MP); the point
     cloud uses it with its own limit."""
     step = 1
     while ((height - 1) // step + 2) * ((width - 1) // step + 2) > max_vertices:
@@ -43,7 +46,7 @@ def sample_indices(n: int, step: int) -> np.ndarray:
     return idx
 
 
-def _subsample(arr: np.ndarray, rows: np.ndarray, cols: np.ndarray, step: int) -> np.ndarray:
+def subsample(arr: np.ndarray, rows: np.ndarray, cols: np.ndarray, step: int) -> np.ndarray:
     if step == 1:
         return arr
     return arr[rows[:, None], cols[None, :]]
@@ -107,9 +110,9 @@ def grid_geometry(pred: Prediction, step: int = 1, topology: bool = True) -> dic
     out (a mesh prebuilt with `topology_mesh` already has them); other grids always get theirs."""
     h, w = pred.height, pred.width
     rows, cols = sample_indices(h, step), sample_indices(w, step)
-    P = _subsample(pred.points, rows, cols, step)
-    R = _subsample(pred.rays, rows, cols, step)
-    D = _subsample(pred.distance, rows, cols, step)
+    P = subsample(pred.points, rows, cols, step)
+    R = subsample(pred.rays, rows, cols, step)
+    D = subsample(pred.distance, rows, cols, step)
     gh, gw = len(rows), len(cols)
     valid = finite_mask(P, R, D)
     all_valid = bool(valid.all())
@@ -122,13 +125,13 @@ def grid_geometry(pred: Prediction, step: int = 1, topology: bool = True) -> dic
         pix_rows = np.repeat(rows.astype(np.int32), gw)
         pix_cols = np.tile(cols.astype(np.int32), gh)
         distance = D.reshape(-1)
-        confidence = _subsample(pred.confidence, rows, cols, step).reshape(-1)
+        confidence = subsample(pred.confidence, rows, cols, step).reshape(-1)
     else:
         vertices = P[valid] * CV_TO_LOCAL
         pix_rows = np.broadcast_to(rows[:, None], (gh, gw))[valid].astype(np.int32)
         pix_cols = np.broadcast_to(cols[None, :], (gh, gw))[valid].astype(np.int32)
         distance = D[valid]
-        confidence = _subsample(pred.confidence, rows, cols, step)[valid]
+        confidence = subsample(pred.confidence, rows, cols, step)[valid]
 
     out = {"rows": pix_rows, "cols": pix_cols, "full_grid": all_valid,
            "vertices": np.ascontiguousarray(vertices, np.float32),

@@ -7,16 +7,53 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import zipfile
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import AddonError
+from .ray_grid import check_net_map
 
-# Keys a worker .npz must hold; the rest (image, intrinsics, sh_coeffs, net_hw) are optional so
-# that a prediction made from rays alone, or by another tool, still builds.
+# Keys a worker .npz must hold; the rest (image, intrinsics, sh_coeffs, net_hw, net_rays,
+# paddings) are optional so that a prediction made from rays alone, by another tool or by an
+# older worker, still builds. Without net_rays the exact rig stores the full-size rays instead.
 _REQUIRED = ("points", "rays", "distance")
+
+
+def read_npz(path: str) -> dict[str, np.ndarray]:
+    """The arrays of an .npz. Stored (uncompressed) members, as the worker writes them, are read
+    straight from the file into their arrays: `np.load` goes through zipfile in small chunks with
+    a CRC over every byte, twice the time for a 12 MP prediction. Compressed members go the usual
+    way. Pickled (object) arrays are refused, as with `allow_pickle=False`."""
+    arrays: dict[str, np.ndarray] = {}
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+        for info in zf.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            if info.compress_type != zipfile.ZIP_STORED:
+                with zf.open(info) as member:
+                    arrays[key] = np.lib.format.read_array(member, allow_pickle=False)
+                continue
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if len(local) != 30 or local[:4] != b"PK\x03\x04":
+                raise ValueError(f"member {info.filename} has no local header")
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            fh.seek(info.header_offset + 30 + name_len + extra_len)
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            if dtype.hasobject:
+                raise ValueError(f"{key} holds Python objects")
+            count = math.prod(shape)
+            arr = np.fromfile(fh, dtype=dtype, count=count)
+            if arr.size != count:
+                raise ValueError(f"{key} is truncated")
+            arrays[key] = arr.reshape(shape, order="F" if fortran else "C")
+    return arrays
 
 
 @dataclass
@@ -29,6 +66,8 @@ class Prediction:
     image: np.ndarray | None = None       # (H,W,3) uint8 RGB as the model saw it (EXIF-rotated)
     intrinsics: np.ndarray | None = None  # (4,) hFoV, vFoV (radians), cx, cy at network resolution
     sh_coeffs: np.ndarray | None = None   # (15,3)
+    net_rays: np.ndarray | None = None    # (Hn,Wn,3) float32 rays on the network grid …
+    paddings: tuple[int, int, int, int] | None = None  # … and the input's (left, right, top, bottom)
     source: str = ""                      # where it came from (for messages and custom properties)
 
     def __post_init__(self) -> None:
@@ -56,6 +95,10 @@ class Prediction:
             self.image = np.ascontiguousarray(img[:, :, :3])
         if self.intrinsics is not None:
             self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64).reshape(-1)
+        if (self.net_rays is None) != (self.paddings is None):
+            raise AddonError(f"{where}: net_rays and paddings come together (one is missing)")
+        if self.net_rays is not None:
+            self.net_rays, self.paddings = check_net_map(self.net_rays, self.paddings, h, w, where)
 
     @property
     def height(self) -> int:
@@ -80,8 +123,11 @@ class Prediction:
 
     @classmethod
     def from_rays(cls, rays: np.ndarray, distance: np.ndarray, *, image: np.ndarray | None = None,
-                  confidence: np.ndarray | None = None, source: str = "") -> "Prediction":
-        """A prediction from unit rays and radial distances (what tests and other tools use)."""
+                  confidence: np.ndarray | None = None, source: str = "",
+                  net_rays: np.ndarray | None = None,
+                  paddings: tuple[int, int, int, int] | None = None) -> "Prediction":
+        """A prediction from unit rays and radial distances (what tests and other tools use);
+        `net_rays` + `paddings`: the network-grid rays `rays` were resized from, if any."""
         rays = np.asarray(rays, dtype=np.float32)
         distance = np.asarray(distance, dtype=np.float32)
         norm = np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -91,7 +137,8 @@ class Prediction:
         if confidence is None:
             confidence = np.zeros(distance.shape, np.float32)
         return cls(points=points, rays=rays, distance=distance, depth=points[..., 2],
-                   confidence=confidence, image=image, source=source)
+                   confidence=confidence, image=image, source=source, net_rays=net_rays,
+                   paddings=paddings)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Prediction":
@@ -100,9 +147,8 @@ class Prediction:
         if not os.path.isfile(path):
             raise AddonError(f"{path}: prediction file not found")
         try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            arrays = read_npz(path)
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, struct.error) as exc:
             raise AddonError(f"{path}: not a readable prediction .npz ({exc})") from None
         missing = [k for k in _REQUIRED if k not in arrays]
         if missing:
@@ -118,6 +164,8 @@ class Prediction:
             image=arrays.get("image"),
             intrinsics=arrays.get("intrinsics"),
             sh_coeffs=arrays.get("sh_coeffs"),
+            net_rays=arrays.get("net_rays"),
+            paddings=arrays.get("paddings"),
             source=path,
         )
 
@@ -125,8 +173,8 @@ class Prediction:
         """Write the same layout `Prediction.load` reads (and the worker writes)."""
         arrays = {"points": self.points, "rays": self.rays, "distance": self.distance,
                   "depth": self.depth, "confidence": self.confidence}
-        for key in ("image", "intrinsics", "sh_coeffs"):
+        for key in ("image", "intrinsics", "sh_coeffs", "net_rays", "paddings"):
             value = getattr(self, key)
             if value is not None:
-                arrays[key] = value
+                arrays[key] = np.asarray(value)
         np.savez(path, **arrays)
