@@ -40,7 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "ray: auto uses it when no parametric camera matches (default auto)")
     p.add_argument("--camera-json", default=None, metavar="OUT.json",
                    help="also write the fitted camera as official UniK3D camera JSON")
-    p.add_argument("--python", default=None, help="interpreter with torch for the worker (default: this one)")
+    p.add_argument("--python", default=None,
+                   help="interpreter with torch for the worker (default: the managed runtime)")
+    p.add_argument("--runtime-dir", default=None, metavar="DIR",
+                   help="the managed runtime's folder (default: the add-on's user folder)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps")
     p.add_argument("--allow-network", action="store_true", help="allow downloading hub weights")
     p.add_argument("--mesh-step", type=int, default=None, help="mesh vertex every N pixels (default: ≤ ~1 M vertices)")
@@ -154,7 +157,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     from . import export, preview, worker_client
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    python = args.python or worker_client.default_python()
+    python = args.python or worker_client.default_python(args.runtime_dir)
     tmp = {key: f"{path}.part{os.getpid()}{os.path.splitext(path)[1]}" for key, path in targets.items()}
     # The exact rig's ray map: a folder of this run's own (no clash with another run's map of the
     # same name), packed into the .blend; opening the file writes it next to the .blend again
@@ -222,6 +225,9 @@ def _one_line(exc: BaseException) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "--install-runtime" in argv:
+        from .runtime import cli  # the installer needs neither bpy nor the reconstruction code
+        return cli.main(argv)
     if _is_video_call(argv):
         from . import video_cli  # another command; imported only when asked for
         return int(video_cli.main(argv) or 0)

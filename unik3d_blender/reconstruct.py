@@ -361,7 +361,8 @@ class ReconstructJob:
                  max_stretch: float | None = None, scene: bpy.types.Scene | None = None, progress: Progress | None = None,
                  worker_root: str | os.PathLike | None = None, keep_prediction: str | None = None,
                  prediction: Prediction | str | os.PathLike | None = None, exact_rig: str = "AUTO",
-                 ray_map_dir: str | os.PathLike | None = None) -> None:
+                 ray_map_dir: str | os.PathLike | None = None,
+                 runtime_dir: str | os.PathLike | None = None) -> None:
         from .rig import check_exact_rig
         self.outputs = check_outputs(outputs)
         self.exact_rig = check_exact_rig(exact_rig)
@@ -407,7 +408,7 @@ class ReconstructJob:
         self.prediction: Prediction | None = None
         if prediction is not None:
             self.prediction = prediction if isinstance(prediction, Prediction) else Prediction.load(prediction)
-        self.python = python or (None if self.prediction is not None else worker_client.default_python())
+        self.python = python or (None if self.prediction is not None else worker_client.default_python(runtime_dir))
         self.worker: worker_client.Worker | None = None
         self.tmpdir: str | None = None
         self.request: dict | None = None
@@ -670,19 +671,21 @@ def reconstruct_image(image: str | os.PathLike | bpy.types.Image, *, weights: st
                       progress: Progress | None = None, allow_network: bool = False,
                       prediction: Prediction | str | os.PathLike | None = None,
                       keep_prediction: str | None = None, exact_rig: str = "AUTO",
-                      ray_map_dir: str | os.PathLike | None = None) -> dict[str, bpy.types.ID]:
+                      ray_map_dir: str | os.PathLike | None = None,
+                      runtime_dir: str | os.PathLike | None = None) -> dict[str, bpy.types.ID]:
     """Reconstruct one image into a new collection; returns the created datablocks by role.
 
     `image`: a file path or an image datablock (packed/generated ones are sent as pixels).
     `camera`: None (the model predicts the camera), a Blender camera object (its rays condition
     the model), or a `{"name", "params"}` dict / JSON path. `prediction`: skip the worker and
     build from this Prediction or .npz. `outputs` may add "rays" (the ray fan); `exact_rig`:
-    "auto", "always" or "never" (see `build_from_prediction`). Raises AddonError (one line) for
-    any bad input."""
+    "auto", "always" or "never" (see `build_from_prediction`). Without `python`, the worker runs
+    in the managed runtime in `runtime_dir` (default: the add-on's user folder). Raises AddonError
+    (one line) for any bad input."""
     job = ReconstructJob(image, weights=weights, camera=camera, resolution_level=resolution_level,
                          outputs=outputs, python=python, device=device, allow_network=allow_network,
                          mesh_step=mesh_step, points_step=points_step, max_stretch=max_stretch,
                          scene=scene, progress=progress, prediction=prediction,
                          keep_prediction=keep_prediction, exact_rig=exact_rig,
-                         ray_map_dir=ray_map_dir)
+                         ray_map_dir=ray_map_dir, runtime_dir=runtime_dir)
     return job.run()

@@ -53,6 +53,15 @@ def parse_range(text: str, what: str = "--frames") -> tuple[int, int]:
     return a, b
 
 
+def _runtime_python(runtime_dir: str | None) -> str | None:
+    """The managed runtime's interpreter when a folder is named; otherwise the worker client's
+    usual choice (the runtime in the add-on's user folder first)."""
+    if not runtime_dir:
+        return None
+    from . import worker_client
+    return worker_client.default_python(runtime_dir)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m unik3d_blender", description="UniK3D: video → animated 3D shot")
     p.add_argument("video", nargs="?", help="movie file")
@@ -65,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="checkpoint file or folder (default: the bundled one)")
     p.add_argument("--resolution-level", type=int, default=9, choices=range(0, 10),
                    metavar="L", help="network input size 0-9 (default 9)")
-    p.add_argument("--python", help="interpreter with torch for the worker (default: this one)")
+    p.add_argument("--python", help="interpreter with torch for the worker (default: the managed runtime)")
+    p.add_argument("--runtime-dir", metavar="DIR",
+                   help="the managed runtime's folder (default: the add-on's user folder)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--outputs", default="mesh,points,camera")
     p.add_argument("--max-vertices", type=int, default=None, help="grid size per frame")
@@ -186,7 +197,8 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
     try:
         summary = reconstruct_video(
             str(video), frames, step=args.step, cache_dir=cache, lens_frames=lens_frames,
-            python=args.python, weights=args.weights, device=args.device, scene=scene,
+            python=args.python or _runtime_python(args.runtime_dir), weights=args.weights,
+            device=args.device, scene=scene,
             blend_dir=None, on_progress=_progress(start), resolution_level=args.resolution_level,
             lock_lens=args.lock_lens, lens_samples=args.lens_samples, outputs=outputs,
             max_vertices=args.max_vertices or DEFAULT_MAX_VERTICES, job_out=(holder := {}))

@@ -45,25 +45,57 @@ def _is_blender_python(executable: str) -> bool:
     return os.path.realpath(executable).startswith(blender_dir + os.sep)
 
 
-def default_python() -> str:
-    """The interpreter that runs the worker when none is given: $UNIK3D_PYTHON, else this
-    process's python unless it is Blender's bundled one."""
+def _torch_findable() -> bool:
+    """Whether this process's own interpreter has torch, found without importing it."""
+    import importlib.util  # noqa: PLC0415
+    try:
+        return importlib.util.find_spec("torch") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def default_python(runtime_dir: str | os.PathLike | None = None) -> str:
+    """The interpreter that runs the worker when none is given: $UNIK3D_PYTHON, else the managed
+    runtime (in `runtime_dir`, default the add-on's user folder) when one is there, else this
+    process's python when it has torch and is not Blender's bundled one (a developer's bpy
+    module). AddonError in one line saying what to do otherwise, or when the managed runtime is
+    incomplete or out of date."""
     env = os.environ.get("UNIK3D_PYTHON", "").strip()
     if env:
         return env
+    from .runtime import environment  # noqa: PLC0415
+    found = environment.status(runtime_dir)
+    if found.ready:
+        return str(found.python)
+    if found.state != "missing":
+        raise AddonError(found.message)
     exe = sys.executable or ""
-    if exe and not _is_blender_python(exe):
+    if exe and not _is_blender_python(exe) and _torch_findable():
         return exe
-    raise AddonError("no Python interpreter with torch is set: choose one in the UniK3D "
-                     "preferences or set UNIK3D_PYTHON")
+    raise AddonError(f"no UniK3D runtime installed: {environment.PREFERENCES_PATH} "
+                     f"(or run {environment.HEADLESS_INSTALL}), or set a custom interpreter")
+
+
+def is_managed(python: str | os.PathLike) -> bool:
+    """Whether `python` is the interpreter of a managed runtime (its venv has our marker folder
+    layout: <env>/bin/python or <env>/Scripts/python.exe beside <env>/unik3d-runtime.json; an
+    unfinished one counts too, so that it is refused rather than used as a custom interpreter)."""
+    from .runtime import environment  # noqa: PLC0415
+    env = Path(python).parent.parent
+    return (env / "pyvenv.cfg").is_file() and env.name == "env" and (
+        (env / environment.MARKER).exists() or (env.parent / "logs").is_dir())
 
 
 class Worker:
     """One worker process. Not thread-safe: use it from one thread (Blender's main thread)."""
 
-    def __init__(self, python: str, root: str | os.PathLike | None = None) -> None:
+    def __init__(self, python: str, root: str | os.PathLike | None = None,
+                 isolated: bool | None = None, check_runtime: bool = True) -> None:
         self.python = str(python)
         self.root = Path(root) if root is not None else PROJECT_ROOT
+        # A managed runtime runs apart from Blender's Python paths and the user's site-packages.
+        self.isolated = is_managed(self.python) if isolated is None else bool(isolated)
+        self.check_runtime = check_runtime   # off only for the installer's own first hello
         self.proc: subprocess.Popen | None = None
         self.hello: dict | None = None
         self.loaded: tuple | None = None     # (weights, device, allow_network) last loaded
@@ -84,8 +116,15 @@ class Worker:
         """Start the process without waiting for it (the hello comes through poll/request)."""
         if self.alive():
             return
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(self.root)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        if self.isolated:
+            if self.check_runtime:
+                self._refuse_stale_runtime()
+            env = {k: v for k, v in os.environ.items() if k not in ("PYTHONHOME", "PYTHONPATH", "VIRTUAL_ENV")}
+            env["PYTHONPATH"] = str(self.root)
+            env["PYTHONNOUSERSITE"] = "1"
+        else:
+            env = dict(os.environ)
+            env["PYTHONPATH"] = os.pathsep.join([str(self.root)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         env["PYTHONUNBUFFERED"] = "1"
         try:
             self.proc = subprocess.Popen(
@@ -114,6 +153,10 @@ class Worker:
             self.kill()
             if self.python not in error:
                 error = f"{self.python}: {error}"
+            if self.isolated:
+                from .runtime import environment  # noqa: PLC0415
+                error += (f": the UniK3D runtime is broken, Repair it in "
+                          f"{environment.PREFERENCES_PATH.rsplit(' > ', 1)[0]}")
             raise AddonError(error)
         self.hello = reply
         return reply
@@ -126,6 +169,14 @@ class Worker:
             return self.hello
         self.launch()
         return self.accept_hello(self.request({"cmd": "hello"}, timeout=timeout))
+
+    def _refuse_stale_runtime(self) -> None:
+        """A managed runtime that is unfinished or was built from other pins than this add-on's
+        is not started: it would run with packages the add-on was not made for."""
+        from .runtime import environment  # noqa: PLC0415
+        found = environment.status(Path(self.python).parent.parent.parent)
+        if not found.ready:
+            raise AddonError(found.message)
 
     def kill(self) -> None:
         """Stop the process now (cancel, unload, quit). Safe to call twice."""

@@ -12,7 +12,7 @@ import sys
 
 import bpy
 
-from . import camera_ops, menus, operators, panels, preferences
+from . import camera_ops, menus, operators, panels, preferences, runtime_ops
 
 # Modules of other parts of the add-on that add UI, relative to this package.
 OPTIONAL_MODULES: tuple[str, ...] = ("..video.ui",)
@@ -21,6 +21,7 @@ _CLASSES = (
     *operators.PROPERTY_GROUPS,
     *preferences.CLASSES,
     *operators.CLASSES,
+    *runtime_ops.CLASSES,
     *camera_ops.CLASSES,
     *panels.CLASSES,
 )
@@ -71,6 +72,7 @@ def unregister() -> None:
     camera_ops.unregister_handlers()
     operators.unregister_properties()
     operators.stop_workers()
+    runtime_ops.stop_install()
     for cls in reversed(_CLASSES):
         if getattr(cls, "is_registered", False):
             bpy.utils.unregister_class(cls)

@@ -33,6 +33,16 @@ DEVICES = (
     ("cuda", "CUDA", "NVIDIA GPU through CUDA (needs a CUDA build of torch)"),
     ("mps", "Metal", "Apple GPU through Metal Performance Shaders"),
 )
+RUNTIME_MODES = (
+    ("MANAGED", "Managed (recommended)", "An inference runtime (Python with torch) that the add-on installs, "
+                                         "checks, updates and removes in its user folder"),
+    ("CUSTOM", "Custom Interpreter", "A Python interpreter of your own that has torch"),
+)
+TORCH_CHOICES = (
+    ("auto", "Auto", "The CUDA build matching your NVIDIA driver, else the CPU build (Metal on Apple silicon)"),
+    ("cpu", "CPU", "The CPU build of torch (smallest download)"),
+    ("cuda", "CUDA", "A CUDA build of torch for NVIDIA GPUs"),
+)
 MODEL_SOURCES = (
     ("DEFAULT", "Bundled", "The demo model shipped inside the add-on (model/weights_demo), when present"),
     ("HUB", "Hugging Face", "Official UniK3D weights, downloaded once into this add-on's user folder"),
@@ -51,6 +61,8 @@ DEFAULTS: dict[str, Any] = {
     "hub_variant": "vits",
     "local_weights": "",
     "python": "",
+    "runtime_mode": "MANAGED",
+    "runtime_torch": "auto",
     "device": "cpu",
     "resolution_level": 9,
 }
@@ -60,22 +72,25 @@ def hub_repo(variant: str) -> str:
     return f"lpiccinelli/unik3d-{variant}"
 
 
-def default_python() -> str:
-    """Interpreter for the worker when none is set ("" when there is none to guess).
+def default_python(runtime_dir: str | None = None) -> str:
+    """Interpreter for the worker when no custom one is set ("" when there is none).
 
-    $UNIK3D_PYTHON, else the one running this process unless that is Blender's bundled Python,
-    which has no torch (the worker client decides; in the bpy module it is the venv's python)."""
+    $UNIK3D_PYTHON, else the managed runtime, else the one running this process when it has
+    torch and is not Blender's bundled Python (the worker client decides)."""
     from .. import worker_client
     try:
-        return worker_client.default_python()
+        return worker_client.default_python(runtime_dir)
     except AddonError:
         return ""
 
 
 def resolve_python(settings: dict[str, Any]) -> str:
-    """The worker's interpreter for these settings, or AddonError saying how to set one."""
+    """The worker's interpreter for these settings, or AddonError saying what to do."""
     python = settings.get("python") or ""
     if not python:
+        if settings.get("runtime_mode", "MANAGED") == "MANAGED":
+            from .. import worker_client
+            return worker_client.default_python(settings.get("runtime_dir"))  # raises what to do
         raise AddonError("No Python interpreter with torch is set: choose one in the UniK3D "
                          "preferences (Worker > Python) or set UNIK3D_PYTHON")
     if not os.path.exists(python):
@@ -120,8 +135,9 @@ def addon_preferences(context=None):
 def get_settings(context=None) -> dict[str, Any]:
     """The preferences as a plain dict; the defaults when the add-on isn't enabled.
 
-    Keys: model_source, hub_variant, local_weights (absolute or ""), python (resolved), device,
-    resolution_level, online_access, weights_dir.
+    Keys: model_source, hub_variant, local_weights (absolute or ""), python (resolved; "" when
+    none is usable), runtime_mode, runtime_torch, runtime_dir, device, resolution_level,
+    online_access, weights_dir.
     """
     values = dict(DEFAULTS)
     prefs = None
@@ -133,7 +149,12 @@ def get_settings(context=None) -> dict[str, Any]:
         for key in DEFAULTS:
             values[key] = getattr(prefs, key)
     values["local_weights"] = bpy.path.abspath(values["local_weights"]) if values["local_weights"] else ""
-    values["python"] = bpy.path.abspath(values["python"]) if values["python"] else default_python()
+    from ..runtime import environment
+    values["runtime_dir"] = str(environment.default_runtime_dir())
+    if values["runtime_mode"] == "CUSTOM" and values["python"]:
+        values["python"] = bpy.path.abspath(values["python"])
+    else:   # managed: the runtime (or, for developers, $UNIK3D_PYTHON / this Python with torch)
+        values["python"] = default_python(values["runtime_dir"])
     values["online_access"] = bool(bpy.app.online_access)
     values["weights_dir"] = weights_dir()
     return values
@@ -179,6 +200,8 @@ class UNIK3D_AddonPreferences(AddonPreferences):
     python: StringProperty(
         name="Python", subtype='FILE_PATH', default=DEFAULTS["python"],
         description="Interpreter with torch that runs the inference worker (empty: $UNIK3D_PYTHON or Blender's own)")
+    runtime_mode: EnumProperty(name="Runtime", items=RUNTIME_MODES, default=DEFAULTS["runtime_mode"])
+    runtime_torch: EnumProperty(name="Torch Build", items=TORCH_CHOICES, default=DEFAULTS["runtime_torch"])
     device: EnumProperty(name="Device", items=DEVICES, default=DEFAULTS["device"])
     resolution_level: IntProperty(
         name="Resolution Level", min=0, max=9, default=DEFAULTS["resolution_level"],
@@ -209,13 +232,18 @@ class UNIK3D_AddonPreferences(AddonPreferences):
 
         box = layout.box()
         box.label(text="Worker", icon='CONSOLE')
-        row = box.row(align=True)
-        row.prop(self, "python")
-        row.operator("unik3d.check_worker", text="Check")
-        if not self.python:
-            guess = default_python()
-            box.label(text=f"Using {guess}" if guess else "Set an interpreter that has torch",
-                      icon='NONE' if guess else 'ERROR')
+        box.row().prop(self, "runtime_mode", expand=True)
+        if self.runtime_mode == "MANAGED":
+            from .runtime_ops import draw_runtime
+            draw_runtime(box, self)
+        else:
+            row = box.row(align=True)
+            row.prop(self, "python")
+            row.operator("unik3d.check_worker", text="Check")
+            if not self.python:
+                guess = default_python()
+                box.label(text=f"Using {guess}" if guess else "Set an interpreter that has torch",
+                          icon='NONE' if guess else 'ERROR')
         if self.worker_status:
             box.label(text=self.worker_status, icon='INFO')
         box.prop(self, "device")
