@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import sys
 import time
 import traceback
@@ -45,12 +46,12 @@ class Worker:
         if cmd == "quit":
             return False
         handler = {"hello": self.hello, "load": self.load, "predict": self.predict,
-                   "predict_frames": self.predict_frames}.get(cmd)
+                   "predict_frames": self.predict_frames, "download": self.download}.get(cmd)
         self.current_id = rid
         try:
             if handler is None:
                 raise RequestError(f"unknown cmd {cmd!r} (expected hello, load, predict, "
-                                   "predict_frames or quit)")
+                                   "predict_frames, download or quit)")
             reply = handler(req)
         except Exception as exc:  # every failure is a reply; the worker itself stays up
             reply = {"ok": False, "error": _describe(exc)}
@@ -148,6 +149,30 @@ class Worker:
         reply = video.predict_frames(self.predictor, req, self.send)
         reply.pop("id", None)
         return reply
+
+
+    def download(self, req: dict) -> dict:
+        """Official weights from the Hub (model/hub_download.py): no torch needed, so a runtime
+        can fetch weights while torch is still being checked. Cancel = kill the worker; the
+        partial download resumes next time."""
+        repo, dest, files = req.get("repo"), req.get("dest"), req.get("files")
+        if not isinstance(repo, str) or not re.fullmatch(r"[\w.-]+/[\w.-]+", repo):
+            raise RequestError("download: \"repo\" must be a hub id such as lpiccinelli/unik3d-vits")
+        if not isinstance(dest, str) or not dest:
+            raise RequestError("download: \"dest\" must be a folder path")
+        if not (isinstance(files, list) and files and all(isinstance(f, str) and f for f in files)):
+            raise RequestError("download: \"files\" must be a list of file names")
+        from . import hub_download
+        last = [-1.0]
+
+        def progress(fraction: float, name: str) -> None:
+            if fraction - last[0] < 0.005 and fraction < 1.0:   # a line per half percent at most
+                return
+            last[0] = fraction
+            self.send({"id": self.current_id, "event": "progress", "stage": "download",
+                       "fraction": round(float(fraction), 4), "file": name})
+        result = hub_download.download(repo, dest, files, revision=req.get("revision"), progress=progress)
+        return {"ok": True, **result}
 
 
 def _import(name: str):

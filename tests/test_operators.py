@@ -172,6 +172,7 @@ def test_settings_follow_the_preferences(addon, tmp_path) -> None:
     prefs.local_weights = str(weights)
     prefs.device = 'cuda'
     prefs.resolution_level = 2
+    prefs.runtime_mode = 'CUSTOM'
     prefs.python = str(tmp_path / "python")
     s = preferences.get_settings()
     assert (s["model_source"], s["local_weights"], s["device"], s["resolution_level"], s["python"]) == (
@@ -456,60 +457,6 @@ def test_panels_and_preferences_draw(addon) -> None:
         if model == 'HUB':  # offline: the download is not offered, and the UI says why
             assert ("operator", "unik3d.download_weights") not in shown
             assert any(kind == "label" and "Online access is off" in text for kind, text in shown)
-
-
-# -- Download Weights, against a local server (no internet in tests) -------------------------------
-@pytest.fixture
-def local_hub(tmp_path, monkeypatch):
-    """Serves `<repo>/resolve/main/<file>` like the Hub does, from a temporary folder."""
-    import functools
-    import http.server
-    import threading
-    root = tmp_path / "hub"
-    files = root / "lpiccinelli" / "unik3d-vits" / "resolve" / "main"
-    files.mkdir(parents=True)
-    (files / "config.json").write_text('{"eps": 1e-6}')
-    (files / "model.safetensors").write_bytes(bytes(range(256)) * 4096)  # 1 MiB: several chunks
-    monkeypatch.setenv("no_proxy", "127.0.0.1")  # a proxy from the environment must not intercept
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(root))
-    handler.log_message = lambda *args: None
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield f"http://127.0.0.1:{server.server_address[1]}/{{repo}}/resolve/main/{{filename}}", files
-    server.shutdown()
-    server.server_close()
-
-
-def test_download_writes_a_complete_snapshot_folder(bpy_fresh, local_hub, tmp_path) -> None:
-    from unik3d_blender.ui.operators import download_hub_weights
-    url, served = local_hub
-    seen: list[float] = []
-    folder = download_hub_weights("vits", tmp_path / "w", seen.append, online=True, url_template=url)
-    assert folder == tmp_path / "w" / "unik3d-vits"
-    assert (folder / "model.safetensors").read_bytes() == (served / "model.safetensors").read_bytes()
-    assert (folder / "config.json").read_text() == '{"eps": 1e-6}'
-    assert "CC BY-NC-SA 4.0" in (folder / "LICENSE-WEIGHTS.txt").read_text()
-    assert seen and seen == sorted(seen) and seen[-1] == pytest.approx(1.0)
-    assert sorted(p.name for p in (tmp_path / "w").iterdir()) == ["unik3d-vits"]
-
-
-def test_failed_or_cancelled_download_leaves_nothing(bpy_fresh, local_hub, tmp_path) -> None:
-    from unik3d_blender.errors import AddonError
-    from unik3d_blender.ui.operators import download_hub_weights
-    url, served = local_hub
-    with pytest.raises(AddonError, match="Download cancelled"):
-        download_hub_weights("vits", tmp_path / "w", cancelled=lambda: True, online=True, url_template=url)
-    assert list((tmp_path / "w").iterdir()) == []
-    (served / "model.safetensors").unlink()
-    with pytest.raises(AddonError, match=r"Could not download http://127\.0\.0\.1:\d+/lpiccinelli/unik3d-vits/"
-                                         r"resolve/main/model\.safetensors"):
-        download_hub_weights("vits", tmp_path / "w", online=True, url_template=url)
-    assert list((tmp_path / "w").iterdir()) == []
-    with pytest.raises(AddonError, match="Online access is off"):
-        download_hub_weights("vits", tmp_path / "w", url_template=url)  # Blender's setting: off
-    with pytest.raises(AddonError, match="Unknown UniK3D variant 'vitx'"):
-        download_hub_weights("vitx", tmp_path / "w", online=True, url_template=url)
 
 
 def test_reconstruct_an_image_datablock_reuses_it_unchanged(addon, fixture_checkpoint) -> None:

@@ -55,6 +55,11 @@ def parse_driver_version(text: str | None) -> tuple[int, ...] | None:
     return tuple(int(g) for g in match.groups() if g is not None)
 
 
+def _fmt(version: tuple[int, ...]) -> str:
+    """NVIDIA's spelling: 560.28.03, 570.26."""
+    return ".".join([str(version[0])] + [f"{part:02d}" for part in version[1:]])
+
+
 def _index(variant: str, mirror: str | None) -> str:
     return f"{(mirror or PYTORCH_INDEX).rstrip('/')}/{variant}"
 
@@ -105,8 +110,8 @@ def decide(system: str, machine: str, driver: str | tuple[int, ...] | None, choi
         if version >= (windows_min if windows else linux_min):
             return TorchBuild(f"torch=={torch_version}+{variant}", f"CUDA ({variant})",
                               index_url=_index(variant, mirror))
-    oldest = ".".join(str(p) for p in (CUDA_VARIANTS[-1][2] if windows else CUDA_VARIANTS[-1][1]))
-    found = ".".join(str(p) for p in version)
+    oldest = _fmt(CUDA_VARIANTS[-1][2] if windows else CUDA_VARIANTS[-1][1])
+    found = driver.strip() if isinstance(driver, str) else _fmt(version)
     if choice == "cuda":
         raise AddonError(f"NVIDIA driver {found} is too old for torch {torch_version}'s CUDA builds "
                          f"(they need {oldest} or newer): update the driver, or choose cpu")

@@ -9,8 +9,6 @@ from __future__ import annotations
 import os
 import shutil
 import threading
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Callable
 
@@ -325,53 +323,65 @@ class UNIK3D_OT_check_worker(Operator):
 
 # -- Download Weights -----------------------------------------------------------------------------
 HUB_FILES = ("config.json", "model.safetensors")
-HUB_URL = "https://huggingface.co/{repo}/resolve/main/{filename}"
-_CHUNK = 1 << 20
 
 
 def download_hub_weights(variant: str, dest: str | os.PathLike,
                          progress: Callable[[float], None] | None = None,
                          cancelled: Callable[[], bool] | None = None, *,
-                         online: bool | None = None, url_template: str = HUB_URL) -> Path:
+                         online: bool | None = None, python: str | None = None) -> Path:
     """Download an official variant into `dest/unik3d-<variant>/`; AddonError on failure.
 
-    `online` defaults to Blender's "Allow Online Access"; without it nothing is fetched. Files go
-    to a `.part` folder first, renamed when complete, so a failed or cancelled download never
-    looks like usable weights."""
+    The download runs in a worker of its own (huggingface_hub in the runtime: a broken transfer
+    resumes where it stopped, every file is checked against the Hub's size and SHA-256);
+    `cancelled` returning True kills that worker and removes its partial files. `online` defaults to Blender's "Allow Online
+    Access"; without it nothing is fetched. Only a complete, verified download gets the final
+    folder name, so a failed or cancelled one never looks like usable weights."""
+    import time
+
+    from .. import worker_client
     if variant not in {v for v, _, _ in preferences.HUB_VARIANTS}:
         raise AddonError(f"Unknown UniK3D variant '{variant}': use vits, vitb or vitl")
     if not (bpy.app.online_access if online is None else online):
         raise AddonError("Online access is off (Preferences > System > Network): not downloading weights")
+    python = python or worker_client.default_python()
     final = Path(dest) / f"unik3d-{variant}"
-    part = Path(dest) / f"unik3d-{variant}.part"
-    shutil.rmtree(part, ignore_errors=True)
-    part.mkdir(parents=True)
     repo = preferences.hub_repo(variant)
+    os.makedirs(dest, exist_ok=True)
+    # A worker of its own: cancelling the download must not stop a reconstruction's worker.
+    worker = worker_client.Worker(python)
     try:
-        for index, filename in enumerate(HUB_FILES):
-            url = url_template.format(repo=repo, filename=filename)
-            try:
-                with urllib.request.urlopen(url, timeout=60) as resp, open(part / filename, "wb") as out:
-                    total = int(resp.headers.get("Content-Length") or 0)
-                    done = 0
-                    while chunk := resp.read(_CHUNK):
-                        if cancelled is not None and cancelled():
-                            raise AddonError("Download cancelled")
-                        out.write(chunk)
-                        done += len(chunk)
-                        if progress is not None and total:
-                            progress((index + done / total) / len(HUB_FILES))
-            except (urllib.error.URLError, OSError, ValueError) as exc:
-                reason = getattr(exc, "reason", None) or exc
-                raise AddonError(f"Could not download {url}: {reason}") from None
-        (part / "LICENSE-WEIGHTS.txt").write_text(
-            f"{repo}: {' '.join(preferences.WEIGHTS_LICENCE[:2])}\n{preferences.WEIGHTS_LICENCE_URL}\n",
-            encoding="utf-8")
-        shutil.rmtree(final, ignore_errors=True)
-        part.rename(final)
+        worker.launch()
+        rid = worker.submit({"cmd": "download", "repo": repo, "dest": str(final), "files": list(HUB_FILES)})
+        reply = None
+        while reply is None:
+            if cancelled is not None and cancelled():
+                raise AddonError("Download cancelled")
+            for msg in worker.poll():
+                if msg.get("dead"):
+                    raise AddonError(msg.get("error") or "the UniK3D worker stopped")
+                if msg.get("id") != rid:
+                    continue
+                if msg.get("event") == "progress":
+                    if progress is not None:
+                        progress(float(msg.get("fraction", 0.0)))
+                elif "event" not in msg:
+                    reply = msg
+                    break
+            else:
+                time.sleep(0.05)
     except BaseException:
-        shutil.rmtree(part, ignore_errors=True)
+        worker.kill()
+        # huggingface_hub downloads to per-process temporary files, which a new worker would not
+        # reuse: nothing of a cancelled or failed download is worth keeping.
+        shutil.rmtree(final.with_name(final.name + ".part"), ignore_errors=True)
         raise
+    worker.kill()
+    if not reply.get("ok"):
+        shutil.rmtree(final.with_name(final.name + ".part"), ignore_errors=True)
+        raise AddonError(f"Could not download {repo}: {reply.get('error') or 'the worker failed'}")
+    (final / "LICENSE-WEIGHTS.txt").write_text(
+        f"{repo}: {' '.join(preferences.WEIGHTS_LICENCE[:2])}\n{preferences.WEIGHTS_LICENCE_URL}\n",
+        encoding="utf-8")
     return final
 
 
@@ -399,7 +409,8 @@ class UNIK3D_OT_download_weights(Operator):
         if self._refuse_offline():
             return {'CANCELLED'}
         try:
-            path = download_hub_weights(self.variant, preferences.weights_dir(create=True))
+            python = preferences.resolve_python(preferences.get_settings(context))
+            path = download_hub_weights(self.variant, preferences.weights_dir(create=True), python=python)
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
@@ -415,12 +426,17 @@ class UNIK3D_OT_download_weights(Operator):
         self._stop = False
         self._error = ""
         self._path = None
+        try:
+            python = preferences.resolve_python(preferences.get_settings(context))
+        except AddonError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
         dest = preferences.weights_dir(create=True)
 
         def work() -> None:
             try:
                 self._path = download_hub_weights(self.variant, dest, lambda f: setattr(self, "_fraction", f),
-                                                  lambda: self._stop)
+                                                  lambda: self._stop, online=True, python=python)
             except AddonError as exc:
                 self._error = str(exc)
         self._thread = threading.Thread(target=work, daemon=True)

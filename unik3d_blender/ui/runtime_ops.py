@@ -79,8 +79,11 @@ def draw_runtime(layout, prefs) -> None:
     else:
         row.operator("unik3d.runtime_install", text="Update", icon='FILE_REFRESH').action = "UPDATE"
         row.operator("unik3d.runtime_install", text="Repair", icon='TOOL_SETTINGS').action = "REPAIR"
+    row = layout.row(align=True)
+    # Check starts the worker in the runtime and shows its hello (torch, devices) below.
+    row.operator("unik3d.check_worker", text="Check", icon='CHECKMARK')
     if found.state != "missing":
-        layout.operator("unik3d.runtime_remove", icon='TRASH')
+        row.operator("unik3d.runtime_remove", icon='TRASH')
     if not bpy.app.online_access:
         col = layout.column(align=True)
         col.label(text="Online access is off, so the runtime can't be installed.", icon='ERROR')
