@@ -20,6 +20,24 @@ def _draw_running(layout) -> bool:
     return True
 
 
+def _draw_no_runtime(layout) -> None:
+    """No runtime to run the model in: say so, and offer the install right here."""
+    import bpy
+    from ..runtime import environment
+    found = environment.status()
+    box = layout.box()
+    box.label(text={"out_of_date": "The UniK3D runtime is out of date",
+                    "incomplete": "The UniK3D runtime is incomplete"}.get(found.state,
+                                                                          "No UniK3D runtime installed"),
+              icon='ERROR')
+    row = box.row()
+    row.enabled = bool(bpy.app.online_access)
+    action = "INSTALL" if found.state == "missing" else ("UPDATE" if found.state == "out_of_date" else "REPAIR")
+    row.operator("unik3d.runtime_install", text=action.title() + " Runtime", icon='IMPORT').action = action
+    if not bpy.app.online_access:
+        box.label(text="Allow online access (Preferences > System > Network) first")
+
+
 def _reconstruct_button(layout, settings, *, source: str, image: str = "") -> None:
     op = layout.operator("unik3d.reconstruct_image", icon='OUTLINER_OB_MESH')
     op.source = source
@@ -47,6 +65,8 @@ class UNIK3D_PT_reconstruct(Panel):
         col.enabled = not busy
         draw_reconstruct_options(col, settings, context)
         values = preferences.get_settings(context)
+        if not values["python"] and values["runtime_mode"] == "MANAGED":
+            _draw_no_runtime(col)
         col.label(text=f"Resolution level {values['resolution_level']}, {values['device'].upper()} "
                        "(see Preferences)")
         image = settings.image if settings.source == 'IMAGE' else ""
