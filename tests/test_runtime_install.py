@@ -80,7 +80,8 @@ def test_headless_install_then_the_cli_reconstructs_the_room(installed, py42, tm
     assert marker["torch_requirement"] == "torch==2.13.0+cpu"   # no driver on this machine
     assert marker["base_python"] == str(py42)
     log = environment.log_path(folder).read_text()
-    assert "Successfully installed" in log and "torch-2.13.0+cpu" in log
+    assert "Successfully installed" in log and "/opt/wheels/torch-2.13.0+cpu" in log
+    assert "retrying with" not in log            # pip's own configuration had the CPU build
     # Nothing went into the installing Python itself.
     probe = subprocess.run([str(py42), "-c", "import importlib.util as u; print(u.find_spec('torch'))"],
                            capture_output=True, text=True)
@@ -348,3 +349,56 @@ def test_offline_failure_cancel_out_of_date_broken_and_repair(installed, tmp_pat
     print(f"repair (a second install, pip's cache warm): {r['repair_s']:.0f} s")
 
     assert r["remove"] == ["FINISHED"] and r["removed_state"] == "missing" and r["removed_env"] is False
+
+
+def _tiny_torch_wheel(folder: Path) -> Path:
+    """A stand-in torch 2.13.0+cpu wheel (a few bytes, with just what the worker's hello reads),
+    so that the index fallback can be tested without unpacking the real one."""
+    import zipfile
+    wheel = folder / "torch-2.13.0+cpu-py3-none-any.whl"
+    dist = "torch-2.13.0+cpu.dist-info"
+    files = {
+        "torch/__init__.py": "__version__ = '2.13.0+cpu'\n"
+                             "class cuda:\n    is_available = staticmethod(lambda: False)\n"
+                             "    device_count = staticmethod(lambda: 0)\n"
+                             "class backends:\n    mps = None\n",
+        f"{dist}/METADATA": "Metadata-Version: 2.1\nName: torch\nVersion: 2.13.0+cpu\n",
+        f"{dist}/WHEEL": "Wheel-Version: 1.0\nGenerator: test\nRoot-Is-Purelib: true\nTag: py3-none-any\n",
+    }
+    files[f"{dist}/RECORD"] = "".join(f"{name},,\n" for name in files) + f"{dist}/RECORD,,\n"
+    with zipfile.ZipFile(wheel, "w") as z:
+        for name, text in files.items():
+            z.writestr(name, text)
+    return wheel
+
+
+def test_the_cpu_build_comes_from_pytorchs_index_only_when_pips_config_has_none(tmp_path, monkeypatch) -> None:
+    """First the exact requirement with the user's pip configuration alone; only when pip finds
+    no such torch, again with the CPU index added (here a local stand-in for it)."""
+    from unik3d_blender.runtime import environment
+    from unik3d_blender.runtime.install import InstallJob
+    from unik3d_blender.runtime.torch_build import TorchBuild
+    if not Path("/opt/pypi/simple/numpy").is_dir():
+        pytest.skip("needs this machine's local package index (/opt/pypi)")
+    wheel = _tiny_torch_wheel(tmp_path)
+    index = tmp_path / "pytorch" / "cpu"
+    (index / "torch").mkdir(parents=True)
+    url = wheel.as_uri().replace("+", "%2B")
+    (index / "torch" / "index.html").write_text(f'<a href="{url}">{wheel.name}</a>\n')
+    # The user's pip configuration: an index with numpy but no torch, no find-links.
+    monkeypatch.setenv("PIP_CONFIG_FILE", os.devnull)
+    monkeypatch.delenv("PIP_FIND_LINKS", raising=False)
+    monkeypatch.setenv("PIP_INDEX_URL", "file:///opt/pypi/simple")
+    pins = tmp_path / "pins.txt"
+    pins.write_text("torch==2.13.0\nnumpy==1.26.4\n")
+    build = TorchBuild("torch==2.13.0+cpu", "CPU", fallback_index_url=index.as_uri())
+    job = InstallJob(tmp_path / "rt", online=True, requirements=pins, build=build)
+    job.start()
+    assert job.wait(interval=0.2) == "done", job.error
+    log = environment.log_path(tmp_path / "rt").read_text()
+    first, _, second = log.partition("torch not found with pip's configuration; retrying with")
+    assert "No matching distribution found for torch==2.13.0+cpu" in first
+    assert "--extra-index-url" not in first          # the first try used the user's config alone
+    assert f"--extra-index-url {index.as_uri()}" in second and "Successfully installed" in second
+    marker = environment.read_marker(tmp_path / "rt")
+    assert (marker["torch"], marker["torch_requirement"]) == ("2.13.0", "torch==2.13.0+cpu")

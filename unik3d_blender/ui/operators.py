@@ -306,9 +306,11 @@ class UNIK3D_OT_check_worker(Operator):
                            description="Interpreter to check (empty: the one in the preferences)")
 
     def execute(self, context):
-        python = bpy.path.abspath(self.python) if self.python else preferences.get_settings(context)["python"]
         prefs = preferences.addon_preferences(context)
         try:
+            # Without a path: the preferences' choice (the managed runtime says what it lacks).
+            python = bpy.path.abspath(self.python) if self.python else \
+                preferences.resolve_python(preferences.get_settings(context))
             message = describe_hello(check_worker(python))
         except AddonError as exc:
             if prefs is not None:
