@@ -402,3 +402,69 @@ def test_the_cpu_build_comes_from_pytorchs_index_only_when_pips_config_has_none(
     assert f"--extra-index-url {index.as_uri()}" in second and "Successfully installed" in second
     marker = environment.read_marker(tmp_path / "rt")
     assert (marker["torch"], marker["torch_requirement"]) == ("2.13.0", "torch==2.13.0+cpu")
+
+
+class _Recorder:
+    """What the modal operator shows: the window manager's progress and the status bar."""
+
+    def __init__(self) -> None:
+        self.progress: list[int] = []
+        self.status: list[str | None] = []
+        self.windows: list = []
+
+    def progress_update(self, value):
+        self.progress.append(value)
+
+    def status_text_set(self, text):
+        self.status.append(text)
+
+    def event_timer_remove(self, timer):
+        pass
+
+    def progress_end(self):
+        pass
+
+
+def _drive_modal(job, events):
+    """Run the install operator's modal() the way Blender's event loop does, on its own timer."""
+    from types import SimpleNamespace
+    from unik3d_blender.ui import runtime_ops
+    wm = _Recorder()
+    context = SimpleNamespace(window_manager=wm, workspace=wm, screen=None)
+    reports: list[tuple[str, str]] = []
+    op = SimpleNamespace(_install=job, _timer=object(),
+                         report=lambda kind, text: reports.append((sorted(kind)[0], text)))
+    op._end = lambda ctx: runtime_ops.UNIK3D_OT_runtime_install._end(op, ctx)
+    runtime_ops._RUNNING["job"] = job
+    result = None
+    for event in events(op._timer):
+        result = runtime_ops.UNIK3D_OT_runtime_install.modal(op, context, event)
+        if result != {'PASS_THROUGH'}:
+            break
+        time.sleep(0.2)
+    return result, reports, wm, runtime_ops.running_install()
+
+
+def test_the_modal_install_shows_progress_and_esc_cancels(bpy_fresh, tmp_path) -> None:
+    from types import SimpleNamespace
+    from unik3d_blender.runtime import environment
+    from unik3d_blender.runtime.install import InstallJob
+    job = InstallJob(tmp_path / "rt", torch="cpu", online=True)
+    job.start()
+
+    def events(timer):
+        for _ in range(600):
+            if job.phase == "resolving":      # pip has started: the artist presses Esc
+                yield SimpleNamespace(type='ESC', value='PRESS', timer=None)
+            yield SimpleNamespace(type='TIMER', value='NOTHING', timer=timer)
+
+    result, reports, wm, still = _drive_modal(job, events)
+    assert result == {'CANCELLED'}
+    assert reports == [("WARNING", f"UniK3D runtime install cancelled; nothing was kept "
+                                   f"(log: {environment.log_path(tmp_path / 'rt')})")]
+    shown = [s for s in wm.status if s]
+    assert shown and all(s.startswith("UniK3D runtime: ") and s.endswith(", Esc to cancel") for s in shown)
+    assert any("creating the environment" in s for s in shown)
+    assert wm.progress == sorted(wm.progress) and wm.status[-1] is None   # cleared at the end
+    assert still is None and environment.status(tmp_path / "rt").state == "missing"
+    assert not (tmp_path / "rt" / "env").exists()
