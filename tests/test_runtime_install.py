@@ -79,6 +79,7 @@ def test_headless_install_then_the_cli_reconstructs_the_room(installed, py42, tm
     assert (marker["torch"], marker["torch_build"], marker["devices"]) == ("2.13.0", "CPU", ["cpu"])
     assert marker["torch_requirement"] == "torch==2.13.0+cpu"   # no driver on this machine
     assert marker["base_python"] == str(py42)
+    assert abs(marker["size_bytes"] - environment.disk_size(folder / "env")) < 1_000_000  # + caches since
     log = environment.log_path(folder).read_text()
     assert "Successfully installed" in log and "/opt/wheels/torch-2.13.0+cpu" in log
     assert "retrying with" not in log            # pip's own configuration had the CPU build

@@ -250,7 +250,9 @@ class InstallJob:
             worker.kill()
         self._say(f"worker hello: {self.hello}\n")
         self._check_cancel()
+        size = environment.disk_size(environment.env_dir(self.runtime_dir))  # once, for the UI
         self.marker = environment.write_marker(self.runtime_dir, {
+            "size_bytes": size,
             "extension_version": pinset.extension_version(),
             "pin_hash": pinset.pin_hash(self.pins),
             "pins": [str(p) for p in self.pins],

@@ -45,10 +45,13 @@ def _after_install(context, job: InstallJob) -> str:
 
 
 def _size_text(found: environment.RuntimeStatus) -> str:
-    key = (str(found.folder), str((found.marker or {}).get("written")))
-    if key not in _SIZES:
-        _SIZES[key] = environment.disk_size(environment.env_dir(found.folder))
-    return f"{_SIZES[key] / 1e9:.2f} GB"
+    size = (found.marker or {}).get("size_bytes")
+    if not isinstance(size, int):   # measured by the installer; walked here only once otherwise
+        key = (str(found.folder), str((found.marker or {}).get("written")))
+        if key not in _SIZES:
+            _SIZES[key] = environment.disk_size(environment.env_dir(found.folder))
+        size = _SIZES[key]
+    return f"{size / 1e9:.2f} GB"
 
 
 def draw_runtime(layout, prefs) -> None:
