@@ -469,3 +469,58 @@ def test_the_modal_install_shows_progress_and_esc_cancels(bpy_fresh, tmp_path) -
     assert wm.progress == sorted(wm.progress) and wm.status[-1] is None   # cleared at the end
     assert still is None and environment.status(tmp_path / "rt").state == "missing"
     assert not (tmp_path / "rt" / "env").exists()
+
+
+def test_the_preferences_show_each_runtime_state_and_its_button(bpy_fresh, tmp_path, monkeypatch) -> None:
+    """Missing → Install; half-built → Repair; other pins → "Runtime out of date — Update"; ready →
+    torch, devices, size and folder. Online access off: the buttons are there but greyed, and a
+    line says why."""
+    import addon_utils
+    from tests.test_operators import _Layout, _WithLayout
+    from unik3d_blender.runtime import environment, pins
+    folder = tmp_path / "rt"
+    monkeypatch.setenv("UNIK3D_RUNTIME_DIR", str(folder))
+    monkeypatch.delenv("UNIK3D_PYTHON", raising=False)
+    addon_utils.enable("unik3d_blender", default_set=True, handle_error=None)
+    try:
+        from unik3d_blender.ui import preferences
+        from unik3d_blender.ui.preferences import UNIK3D_AddonPreferences
+        prefs = preferences.addon_preferences()
+
+        def shown() -> list:
+            seen: list = []
+            UNIK3D_AddonPreferences.draw(_WithLayout(prefs, _Layout(bpy_fresh, seen)), bpy_fresh.context)
+            return seen
+
+        missing = shown()
+        assert any("No runtime installed" in t for k, t in missing if k == "label")
+        assert ("operator", "unik3d.runtime_install") in missing
+        assert ("operator", "unik3d.runtime_remove") not in missing
+        assert any("Online access is off, so the runtime can't be installed" in t for k, t in missing)
+
+        env = folder / "env"
+        (env / "bin").mkdir(parents=True)
+        (env / "pyvenv.cfg").write_text("home = /usr\n")
+        (env / "bin" / "python").symlink_to(sys.executable)
+        half = shown()
+        assert any("Runtime incomplete" in t and "Repair" in t for k, t in half if k == "label")
+
+        info = {"pin_hash": "0" * 16, "torch": "2.13.0", "torch_build": "CPU", "devices": ["cpu"],
+                "size_bytes": 1_234_000_000}
+        environment.write_marker(folder, info)
+        assert any(t == "Runtime out of date — Update" for k, t in shown() if k == "label")
+
+        environment.write_marker(folder, dict(info, pin_hash=pins.pin_hash(pins.read_pins())))
+        bpy_fresh.context.preferences.system.use_online_access = True
+        ready = shown()
+        labels = [t for k, t in ready if k == "label"]
+        assert "Installed: torch 2.13.0 (CPU), devices: cpu" in labels
+        assert f"1.23 GB in {folder}" in labels
+        assert ("operator", "unik3d.runtime_remove") in ready and ("operator", "unik3d.check_worker") in ready
+        assert not any("Online access is off" in t for t in labels)
+        prefs.runtime_mode = 'CUSTOM'
+        custom = shown()
+        assert ("prop", "python") in custom and ("operator", "unik3d.runtime_install") not in custom
+    finally:
+        bpy_fresh.context.preferences.system.use_online_access = False
+        addon_utils.disable("unik3d_blender", default_set=True)
