@@ -60,6 +60,13 @@ def shown_as_stored(path: str | os.PathLike) -> bool:
         return False
 
 
+def save_jpeg(rgb: np.ndarray, path: str | os.PathLike, quality: int = 95) -> None:
+    """Write H×W×3 uint8 pixels as a baseline JPEG (4:4:4, no EXIF: it shows as stored)."""
+    from PIL import Image
+    Image.fromarray(np.ascontiguousarray(rgb, np.uint8), "RGB").save(path, "JPEG", quality=quality,
+                                                                     subsampling=0)
+
+
 def from_array(arr: np.ndarray, name: str = "image array") -> np.ndarray:
     """Normalise an (H,W), (H,W,1), (H,W,3) or (H,W,4) array of any supported dtype."""
     if arr.ndim == 2:

@@ -12,10 +12,16 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import sys
 import time
 import traceback
 from typing import Any, Callable, TextIO
+
+# Above this size a lossless copy of a decoded photo (a rotated phone picture, a 16-bit TIFF)
+# would weigh more in the .blend than the geometry; the add-on then packs a quality-95 JPEG of
+# the decoded pixels, which the worker writes with Pillow ("display" in the image event).
+DISPLAY_JPEG_PIXELS = 2_000_000
 
 
 class RequestError(Exception):
@@ -45,12 +51,12 @@ class Worker:
         if cmd == "quit":
             return False
         handler = {"hello": self.hello, "load": self.load, "predict": self.predict,
-                   "predict_frames": self.predict_frames}.get(cmd)
+                   "predict_frames": self.predict_frames, "download": self.download}.get(cmd)
         self.current_id = rid
         try:
             if handler is None:
                 raise RequestError(f"unknown cmd {cmd!r} (expected hello, load, predict, "
-                                   "predict_frames or quit)")
+                                   "predict_frames, download or quit)")
             reply = handler(req)
         except Exception as exc:  # every failure is a reply; the worker itself stays up
             reply = {"ok": False, "error": _describe(exc)}
@@ -116,9 +122,11 @@ class Worker:
             raise RequestError("predict: \"camera\" must be {\"name\", \"params\"} or null")
         if rays is not None and not isinstance(rays, str):
             raise RequestError("predict: \"rays\" must be a .npy file path or null")
-        decoded = req.get("decoded")
+        decoded, display = req.get("decoded"), req.get("display")
         if decoded is not None and not isinstance(decoded, str):
             raise RequestError("predict: \"decoded\" must be a .npy file path or null")
+        if display is not None and not isinstance(display, str):
+            raise RequestError("predict: \"display\" must be a .jpg file path or null")
         level = req.get("resolution_level", 9)
         runner = _import("runner")
         start = time.perf_counter()
@@ -132,9 +140,16 @@ class Worker:
                     np.save(decoded, img, allow_pickle=False)
                 except OSError:
                     return
-                self.send({"id": self.current_id, "event": "image", "path": decoded,
-                           "size": [int(img.shape[1]), int(img.shape[0])],
-                           "as_stored": _import("images").shown_as_stored(image)})
+                as_stored = _import("images").shown_as_stored(image)
+                event = {"id": self.current_id, "event": "image", "path": decoded,
+                         "size": [int(img.shape[1]), int(img.shape[0])], "as_stored": as_stored}
+                if display and not as_stored and img.shape[0] * img.shape[1] > DISPLAY_JPEG_PIXELS:
+                    try:
+                        _import("images").save_jpeg(img, display)
+                        event["display"] = display
+                    except OSError:
+                        pass
+                self.send(event)
         runner.predict_to_files(self.predictor, image, out, camera=camera, rays=rays,
                                 resolution_level=level, ply=req.get("ply"), progress=self.progress,
                                 on_image=on_image)
@@ -148,6 +163,30 @@ class Worker:
         reply = video.predict_frames(self.predictor, req, self.send)
         reply.pop("id", None)
         return reply
+
+
+    def download(self, req: dict) -> dict:
+        """Official weights from the Hub (model/hub_download.py): no torch needed, so a runtime
+        can fetch weights while torch is still being checked. Cancel = kill the worker; the
+        partial download resumes next time."""
+        repo, dest, files = req.get("repo"), req.get("dest"), req.get("files")
+        if not isinstance(repo, str) or not re.fullmatch(r"[\w.-]+/[\w.-]+", repo):
+            raise RequestError("download: \"repo\" must be a hub id such as lpiccinelli/unik3d-vits")
+        if not isinstance(dest, str) or not dest:
+            raise RequestError("download: \"dest\" must be a folder path")
+        if not (isinstance(files, list) and files and all(isinstance(f, str) and f for f in files)):
+            raise RequestError("download: \"files\" must be a list of file names")
+        from . import hub_download
+        last = [-1.0]
+
+        def progress(fraction: float, name: str) -> None:
+            if fraction - last[0] < 0.005 and fraction < 1.0:   # a line per half percent at most
+                return
+            last[0] = fraction
+            self.send({"id": self.current_id, "event": "progress", "stage": "download",
+                       "fraction": round(float(fraction), 4), "file": name})
+        result = hub_download.download(repo, dest, files, revision=req.get("revision"), progress=progress)
+        return {"ok": True, **result}
 
 
 def _import(name: str):

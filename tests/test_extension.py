@@ -38,7 +38,7 @@ def test_zip_validates(built_zip: Path) -> None:
 SHIPPED_TOP_LEVEL = {"__init__.py", "blender_manifest.toml", "LICENSE", "README.md", "unik3d_blender", "model"}
 # Modules that only develop, train, evaluate or test the model; none of them may ship.
 DEV_MODULES = {"train", "train_data", "losses", "ema", "finetune", "evaluate", "metrics", "dataset",
-               "fixture_weights", "ray_render", "frame_runner", "conftest"}
+               "fixture_weights", "ray_render", "frame_runner", "hf_fake_hub", "packaging", "conftest"}
 
 
 def test_zip_ships_exactly_the_runtime(built_zip: Path) -> None:

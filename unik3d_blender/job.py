@@ -119,7 +119,8 @@ class ReconstructJob:
         self.prediction: Prediction | None = None
         if prediction is not None:
             self.prediction = prediction if isinstance(prediction, Prediction) else Prediction.load(prediction)
-        self.python = opts.python or (None if self.prediction is not None else worker_client.default_python())
+        self.python = opts.python or (None if self.prediction is not None
+                                      else worker_client.default_python(opts.runtime_dir))
         self.worker: worker_client.Worker | None = None
         self.tmpdir: str | None = None
         self.request: dict | None = None
@@ -157,7 +158,8 @@ class ReconstructJob:
         out = os.path.join(self.tmpdir, "prediction.npz")
         return {"cmd": "predict", "image": image_arg, "camera": self.camera_dict, "rays": rays_arg,
                 "resolution_level": self.resolution_level, "out": out,
-                "decoded": os.path.join(self.tmpdir, "decoded.npy")}
+                "decoded": os.path.join(self.tmpdir, "decoded.npy"),
+                "display": os.path.join(self.tmpdir, "display.jpg")}
 
     def _set_progress(self, stage: str, fraction: float) -> None:
         self.stage, self.fraction = stage, float(fraction)
@@ -167,9 +169,9 @@ class ReconstructJob:
         if msg.get("event") == "progress":
             self._set_progress(str(msg.get("stage", "")), float(msg.get("fraction", 0.0)))
         elif msg.get("event") == "image" and self.request is not None:
-            self._prebuild(msg.get("path"), msg.get("as_stored") is True)
+            self._prebuild(msg.get("path"), msg.get("as_stored") is True, msg.get("display"))
 
-    def _prebuild(self, path: Any, as_stored: bool = False) -> None:
+    def _prebuild(self, path: Any, as_stored: bool = False, display: Any = None) -> None:
         """The worker has decoded the image and starts its network: build what does not need the
         prediction now (see prebuild.py). Any problem here only costs the overlap: the build
         after the prediction then makes everything itself."""
@@ -183,8 +185,13 @@ class ReconstructJob:
             reuse = self.datablock is not None and tuple(self.datablock.size) == (w, h)
             # A plain photo file (the worker's `as_stored`) is packed as it is; a datablock's
             # pixels, or a file Blender would show differently (EXIF rotation, 16-bit, alpha,
-            # ...), are packed from the decoded pixels.
-            image_file = self.image_path if as_stored and self.datablock is None else None
+            # ...), are packed from the decoded pixels: as the worker's JPEG of them when the
+            # photo is large (its `display`), else losslessly.
+            image_file = None
+            if self.datablock is None and as_stored:
+                image_file = self.image_path
+            elif display is not None and display == self.request.get("display") and os.path.isfile(display):
+                image_file = display
             self.prebuilt = prebuild(pixels, self.name, self.outputs, mesh_step=self.mesh_step,
                                      points_step=self.points_step, pack_image=not reuse,
                                      image_file=image_file)

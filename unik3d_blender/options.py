@@ -30,6 +30,7 @@ class ReconstructOptions:
     ray_map_dir: str | None = None          # where the exact rig's ray map is written
     keep_prediction: str | None = None      # also copy the raw prediction .npz here
     worker_root: str | None = None          # the folder holding model/ (default: this extension)
+    runtime_dir: str | None = None          # the managed runtime's folder, used when no `python`
 
     def __post_init__(self) -> None:
         checked = {
@@ -43,7 +44,7 @@ class ReconstructOptions:
             "max_stretch": validate.check_max_stretch(self.max_stretch),
             "exact_rig": check_exact_rig(self.exact_rig),
         }
-        for key in ("python", "ray_map_dir", "keep_prediction", "worker_root"):
+        for key in ("python", "ray_map_dir", "keep_prediction", "worker_root", "runtime_dir"):
             value = getattr(self, key)
             checked[key] = os.fspath(value) if value is not None else None
         for key, value in checked.items():
