@@ -182,6 +182,27 @@ def test_settings_follow_the_preferences(addon, tmp_path) -> None:
         preferences.resolve_python(s)
 
 
+def test_a_saved_interpreter_is_used_until_a_runtime_is_installed(addon, tmp_path, monkeypatch) -> None:
+    bpy, prefs = addon
+    from unik3d_blender import worker_client
+    from unik3d_blender.errors import AddonError
+    from unik3d_blender.ui import preferences
+
+    def no_runtime(runtime_dir=None):
+        raise AddonError("no UniK3D runtime installed")
+
+    monkeypatch.setattr(worker_client, "default_python", no_runtime)
+    saved = tmp_path / "python"
+    saved.write_text("")
+    prefs.runtime_mode = 'MANAGED'
+    prefs.python = str(saved)
+    assert preferences.get_settings()["python"] == str(saved)
+    prefs.python = ""
+    assert preferences.get_settings()["python"] == ""
+    with pytest.raises(AddonError, match="no UniK3D runtime installed"):
+        preferences.resolve_python(preferences.get_settings())
+
+
 # -- Check Worker -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def python_without_torch(tmp_path_factory) -> str:

@@ -151,10 +151,15 @@ def get_settings(context=None) -> dict[str, Any]:
     values["local_weights"] = bpy.path.abspath(values["local_weights"]) if values["local_weights"] else ""
     from ..runtime import environment
     values["runtime_dir"] = str(environment.default_runtime_dir())
-    if values["runtime_mode"] == "CUSTOM" and values["python"]:
-        values["python"] = bpy.path.abspath(values["python"])
+    custom = bpy.path.abspath(values["python"]) if values["python"] else ""
+    if values["runtime_mode"] == "CUSTOM" and custom:
+        values["python"] = custom
     else:   # managed: the runtime (or, for developers, $UNIK3D_PYTHON / this Python with torch)
         values["python"] = default_python(values["runtime_dir"])
+        # An interpreter saved before the managed runtime existed keeps working until a runtime
+        # is installed, instead of Reconstruct suddenly asking for an install.
+        if not values["python"] and custom and os.path.isfile(custom):
+            values["python"] = custom
     values["online_access"] = bool(bpy.app.online_access)
     values["weights_dir"] = weights_dir()
     return values
