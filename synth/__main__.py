@@ -15,6 +15,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", default="160x120", help="WIDTHxHEIGHT (panoramas use WIDTHx(WIDTH/2))")
     parser.add_argument("--groups", default="pinhole,fisheye,pano", help="camera groups, comma-separated")
     parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
+    parser.add_argument("--tilt", type=float, default=None, metavar="DEG",
+                        help="draw pitch and roll uniformly within ±DEG (default: mostly level poses)")
     parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
     args = parser.parse_args(argv)
     from unik3d_blender.errors import AddonError
@@ -24,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.lens is not None and args.lens not in cameras.FISHEYE_TYPES:
             raise AddonError(f"--lens {args.lens!r}: choose from {','.join(cameras.FISHEYE_TYPES)}")
         generate(args.out, args.count, args.seed, parse_size(args.size), parse_groups(args.groups),
-                 start=args.start, threads=args.threads, lens=args.lens)
+                 start=args.start, threads=args.threads, lens=args.lens,
+                 tilt_deg=args.tilt)
     except AddonError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

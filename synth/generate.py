@@ -64,9 +64,10 @@ class Session:
 
     def sample(self, seed: int, index: int, group: str, size: tuple[int, int],
                lens: str | None = None, layout: str | None = None,
-               fov_deg: float | None = None) -> tuple[dict, dict]:
+               fov_deg: float | None = None, tilt: tuple[float, float] | None = None) -> tuple[dict, dict]:
         """Build, render and read back sample `index`; returns (arrays, info). `lens`, `layout`
-        ("room"/"outdoor") and `fov_deg` (fisheye) pin what is otherwise drawn at random."""
+        ("room"/"outdoor"), `fov_deg` (fisheye) and `tilt` ((pitch, roll) in radians) pin what is
+        otherwise drawn at random."""
         rng = np.random.default_rng([seed, index])
         width, height = cameras.output_size(group, *size)
         spec = cameras.sample_camera(rng, group, width, height, lens, fov_deg)
@@ -81,6 +82,8 @@ class Session:
             zen = scenes.random_colour(rng, (0.3, 0.7), (0.5, 0.9))
             materials.set_sky(self.library["world"], hz, zen, float(rng.uniform(0.6, 1.5)))
         pitch, roll, yaw = _pose(rng, group, layout, facts.get("look"))
+        if tilt is not None:  # drawn anyway, so the rest of the sample stays what (seed, index) makes
+            pitch, roll = float(tilt[0]), float(tilt[1])
         self.camera.location = [float(v) for v in facts["camera"]]
         self.camera.rotation_euler = (math.pi / 2 + pitch, roll, yaw)
         cameras.apply_camera(self.camera.data, spec)
@@ -97,7 +100,10 @@ class Session:
                        "size": [width, height],
                        **{k: v for k, v in spec.items() if k.startswith("nominal")}},
             "pose": {"location": list(self.camera.location), "rotation_euler": list(self.camera.rotation_euler),
-                     "matrix_world": [list(r) for r in self.camera.matrix_world]},
+                     "matrix_world": [list(r) for r in self.camera.matrix_world],
+                     # The floor is z = 0 in both layouts, so the height above it is location z.
+                     "pitch_deg": math.degrees(pitch), "roll_deg": math.degrees(roll),
+                     "yaw_deg": math.degrees(yaw), "height": float(self.camera.location[2])},
             "fov": measured_fov(arrays["rays"]),
             "scene": {"layout": layout, **{k: v for k, v in facts.items() if k not in ("camera", "layout", "look")},
                       "objects": builder.objects},
@@ -129,8 +135,11 @@ def parse_groups(text: str) -> tuple[str, ...]:
 
 def generate(out: str | Path, count: int, seed: int = 0, size: tuple[int, int] = (160, 120),
              groups: Sequence[str] = cameras.GROUPS, start: int = 0, threads: int = 0,
-             lens: str | None = None, progress: Callable[[str], None] | None = print) -> list[dict]:
-    """Write samples start..start+count−1 into `out` (sample i uses group i mod len(groups))."""
+             lens: str | None = None, progress: Callable[[str], None] | None = print,
+             tilt_deg: float | None = None) -> list[dict]:
+    """Write samples start..start+count−1 into `out` (sample i uses group i mod len(groups)).
+    `tilt_deg`: pitch and roll drawn uniformly within ±tilt_deg instead of the usual, mostly
+    level, poses (layout tests need steep ones)."""
     if count < 1:
         raise AddonError(f"--count {count}: must be at least 1")
     out = Path(out)
@@ -140,7 +149,11 @@ def generate(out: str | Path, count: int, seed: int = 0, size: tuple[int, int] =
     t0 = time.perf_counter()
     for k, index in enumerate(range(start, start + count)):
         group = groups[index % len(groups)]
-        arrays, info = session.sample(seed, index, group, size, lens=lens)
+        tilt = None
+        if tilt_deg is not None:
+            # Its own stream, so that the sample's scene and lens do not change with the option.
+            tilt = tuple(np.radians(np.random.default_rng([seed, index, 1]).uniform(-tilt_deg, tilt_deg, 2)))
+        arrays, info = session.sample(seed, index, group, size, lens=lens, tilt=tilt)
         writer.write_sample(out, info["id"], arrays, info)
         entries.append({"id": info["id"], "seed": seed, "group": group, "metric_group": info["metric_group"],
                         "lens": info["camera"]["blender"].get("panorama_type", "PERSP"),

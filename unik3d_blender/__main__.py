@@ -64,6 +64,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--glb", default=None, help="also write a binary glTF (camera-local, Y up)")
     p.add_argument("--preview", default=None, help="also render a small Cycles preview PNG through the camera")
     p.add_argument("--prediction", default=None, help="also keep the raw prediction .npz here")
+    p.add_argument("--from-prediction", default=None, metavar="P.npz",
+                   help="build from this prediction file instead of running the network (keys: rays "
+                        "H×W×3 unit OpenCV, distance H×W metres; optional confidence, image)")
+    p.add_argument("--align", default="level", metavar="auto|floor|level",
+                   help="floor: stand the rig on the floor found in the prediction (world Z = 0, camera "
+                        "at its height); auto: floor when one is found, else level (default level)")
+    p.add_argument("--scale", type=_number, default=None, help="rescale the rig about the camera by this factor")
+    p.add_argument("--export-camera", default=None, metavar="PATH",
+                   help="also export the rig camera: .fbx, .abc or .usd/.usda/.usdc (Blender's exporters)")
+    p.add_argument("--stmap", default=None, metavar="DIR",
+                   help="also write undistort/redistort ST-maps (EXR) to the fitted pinhole in DIR")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     return p
 
@@ -140,13 +151,29 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         weights=args.weights, resolution_level=args.resolution_level, outputs=args.outputs,
         python=args.python, device=args.device, allow_network=args.allow_network,
         mesh_step=args.mesh_step, points_step=args.points_step, max_stretch=args.max_stretch,
-        exact_rig=args.exact_rig)
+        exact_rig=args.exact_rig, align=args.align, scale=args.scale)
     outputs = options.outputs
+    from_prediction = None
+    if args.from_prediction:
+        from .prediction_file import load_prediction_file
+        from_prediction = load_prediction_file(args.from_prediction)
     targets = {"blend": _check_target(args.output, "output", ".blend")}
     for key, ext in (("ply", ".ply"), ("glb", ".glb"), ("preview", ".png"), ("prediction", ".npz"),
                      ("camera_json", ".json")):
         if getattr(args, key):
             targets[key] = _check_target(getattr(args, key), f"{key} output", ext)
+    if args.export_camera:
+        from .camera_export import export_format
+        export_format(args.export_camera)
+        targets["export_camera"] = _check_target(args.export_camera, "camera export")
+        if "camera" not in outputs:
+            raise AddonError("--export-camera needs the camera output (add camera to --outputs)")
+    stmap_dir = None
+    if args.stmap:
+        from .stmap import check_stmap_dir
+        stmap_dir = check_stmap_dir(args.stmap)
+        if "camera" not in outputs:
+            raise AddonError("--stmap needs the camera output (add camera to --outputs)")
     if args.ply and not {"mesh", "points"} & set(outputs):
         raise AddonError("--ply needs the mesh or points output")
     if args.preview and "camera" not in outputs:
@@ -170,11 +197,18 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     # (the add-on's load_post handler).
     ray_map_dir = tempfile.mkdtemp(prefix="unik3d_rays_")
     try:
+        if from_prediction is not None:
+            from .prediction_file import attach_image
+            attach_image(from_prediction, image)
+            if "prediction" in tmp:
+                from_prediction.save(tmp["prediction"])
         made = reconstruct.reconstruct_image(
-            image, camera=camera, scene=scene, progress=progress,
+            image, camera=camera, scene=scene, progress=progress, prediction=from_prediction,
             options=ReconstructOptions.make(options, python=python, ray_map_dir=ray_map_dir,
-                                            keep_prediction=tmp.get("prediction")))
+                                            keep_prediction=tmp.get("prediction")
+                                            if from_prediction is None else None))
         progress.release()
+        progress.say(f"align: {made['rig'].get('unik3d_align_note', 'level rig')}")
         note = reconstruct.demo_note(made)
         if note:  # shown even with --quiet: the result is not what a real checkpoint gives
             sys.stderr.write(f"unik3d: NOTE: {note}\n")
@@ -203,6 +237,15 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             from .rig import write_camera_json
             err = write_camera_json(made["camera"], tmp["camera_json"])
             progress.say(f"camera JSON exported (worst error {err:.3f}°)")
+        if "export_camera" in tmp:
+            from .camera_export import export_camera
+            export_camera(made["camera"], tmp["export_camera"], scene=scene,
+                          fmt=os.path.splitext(targets["export_camera"])[1])
+            progress.say("camera exported")
+        if stmap_dir is not None:
+            from .stmap import write_stmaps
+            written = write_stmaps(made["camera"], stmap_dir)
+            progress.say(f"ST-maps written: {', '.join(os.path.basename(w) for w in written)}")
         if "preview" in tmp:
             progress.say("rendering preview")
             preview.render_preview(tmp["preview"], scene=scene, camera=made["camera"])

@@ -14,7 +14,7 @@ from typing import Callable, Iterable
 
 import bpy
 
-from . import materials, mesh, points, rig, validate
+from . import floor, layout, materials, mesh, points, rig, validate
 from .camera_fit import fit_camera
 from .cleanup import remove_ids
 from .errors import AddonError
@@ -30,6 +30,7 @@ class _Arrays:
     fit: object = None
     geo: object = None
     cloud: object = None
+    floor: object = None      # floor.FloorFit when an align other than level was asked
 
 
 def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = validate.OUTPUTS, *,
@@ -39,7 +40,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
                           progress: Progress | None = None,
                           metadata: dict | None = None, exact_rig: str = "AUTO",
                           ray_map_dir: str | os.PathLike | None = None,
-                          prebuilt: Prebuilt | None = None) -> dict[str, bpy.types.ID]:
+                          prebuilt: Prebuilt | None = None, align: str = "level",
+                          scale: float | None = None) -> dict[str, bpy.types.ID]:
     """Build the rig for `pred` into a new collection named `name` (made unique by Blender).
 
     Returns {"collection", "rig", and per output "camera"/"mesh"/"points"/"rays", plus "image",
@@ -49,7 +51,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
     ≥ 4.5), "always" or "never"; its ray-map EXR goes to `ray_map_dir` (default: next to the saved
     .blend, else a temporary folder) and is packed into the file. `prebuilt`: a `Prebuilt` made
     from the same image while the network ran; this build owns it from here on (uses what fits,
-    removes the rest, and all of it on failure)."""
+    removes the rest, and all of it on failure). `align` ("auto" | "floor" | "level") and `scale`
+    (a factor about the camera) place the rig (layout.py); what was done is on the rig."""
     outputs = validate.check_outputs(outputs)
     exact_rig = rig.check_exact_rig(exact_rig)
     if not isinstance(pred, Prediction):
@@ -63,6 +66,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
         raise AddonError(f"image must be a bpy Image datablock, got {type(image).__name__}")
     if ("mesh" in outputs or "points" in outputs) and not mesh.finite_mask(pred.points, None, pred.distance).any():
         raise AddonError(f"{pred.source or 'prediction'}: no finite 3D points to build")
+    align = layout.check_align(align)
+    scale = layout.check_scale(scale)
     scene = scene or bpy.context.scene
     if scene is None:
         raise AddonError("no scene to build into")
@@ -71,7 +76,8 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
     created: list = list(pre.ids) if pre is not None else []
     report = progress or (lambda stage, fraction: None)
     try:
-        arrays = _arrays(pred, outputs, fit, mesh_step, points_step, pre)
+        arrays = _arrays(pred, outputs, fit, mesh_step, points_step, pre, align)
+        layout.decide(arrays.floor, align)   # `floor` without a floor fails here, before building
         report("build", 0.0)
         name = name.strip()
         result = _rig(pred, name, outputs, scene, image, pre, arrays, exact_rig, ray_map_dir, created)
@@ -83,6 +89,9 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] = 
         report("build", 0.6)
         if "mesh" in outputs:
             _mesh(pred, name, result, mesh_step, max_stretch, pre, arrays, created)
+        layout.apply_align(result["rig"], arrays.floor, align)
+        if scale is not None and scale != 1.0:
+            layout.scale_rig(result["rig"], scale)
         _provenance(result["rig"], pred, metadata)
         _scene_settings(scene, pred, result)
         if pre is not None:
@@ -109,9 +118,11 @@ def _adopt(prebuilt: Prebuilt | None, pred: Prediction, mesh_step: int, points_s
 
 
 def _arrays(pred: Prediction, outputs: tuple[str, ...], fit, mesh_step: int, points_step: int,
-            pre: Prebuilt | None) -> _Arrays:
+            pre: Prebuilt | None, align: str = "level") -> _Arrays:
     """The numpy work, side by side in threads (numpy releases the GIL); touches no Blender data."""
-    with ThreadPoolExecutor(max_workers=3) as pool:
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        floor_job = (pool.submit(floor.fit_floor, pred.points, pred.confidence)
+                     if align != "level" else None)
         fit_job = pool.submit(fit_camera, pred.rays) if "camera" in outputs and fit is None else None
         geo_job = (pool.submit(mesh.grid_geometry, pred, mesh_step, pre is None or pre.mesh is None)
                    if "mesh" in outputs else None)
@@ -119,7 +130,8 @@ def _arrays(pred: Prediction, outputs: tuple[str, ...], fit, mesh_step: int, poi
                      if "points" in outputs else None)
         return _Arrays(fit=fit_job.result() if fit_job is not None else fit,
                        geo=geo_job.result() if geo_job is not None else None,
-                       cloud=cloud_job.result() if cloud_job is not None else None)
+                       cloud=cloud_job.result() if cloud_job is not None else None,
+                       floor=floor_job.result() if floor_job is not None else None)
 
 
 def _rig(pred: Prediction, name: str, outputs: tuple[str, ...], scene: bpy.types.Scene,

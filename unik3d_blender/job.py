@@ -347,7 +347,8 @@ class ReconstructJob:
                 self.prediction, self.name, self.outputs, scene=self.scene, mesh_step=self.mesh_step,
                 points_step=self.points_step, max_stretch=self.max_stretch, image=self._reusable_image(),
                 progress=self.progress, metadata=meta, exact_rig=self.exact_rig,
-                ray_map_dir=self.ray_map_dir, prebuilt=self.prebuilt)
+                ray_map_dir=self.ray_map_dir, prebuilt=self.prebuilt, align=self.options.align,
+                scale=self.options.scale)
             self.prebuilt = None   # owned (used or removed) by the build, also when it failed
             self.timings["build"] = time.perf_counter() - t
             self.timings["total"] = time.perf_counter() - self._t0

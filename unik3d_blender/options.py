@@ -30,6 +30,8 @@ class ReconstructOptions:
     ray_map_dir: str | None = None          # where the exact rig's ray map is written
     keep_prediction: str | None = None      # also copy the raw prediction .npz here
     worker_root: str | None = None          # the folder holding model/ (default: this extension)
+    align: str = "level"                    # auto | floor | level: stand the rig on its floor
+    scale: float | None = None              # rescale the rig about the camera by this factor
 
     def __post_init__(self) -> None:
         checked = {
@@ -42,6 +44,8 @@ class ReconstructOptions:
             "points_step": validate.check_step(self.points_step, "point step"),
             "max_stretch": validate.check_max_stretch(self.max_stretch),
             "exact_rig": check_exact_rig(self.exact_rig),
+            "align": validate.check_align(self.align),
+            "scale": validate.check_scale(self.scale),
         }
         for key in ("python", "ray_map_dir", "keep_prediction", "worker_root"):
             value = getattr(self, key)

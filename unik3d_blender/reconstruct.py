@@ -49,8 +49,9 @@ def reconstruct_image(image: str | os.PathLike | bpy.types.Image, *, camera: Any
     build from this Prediction or .npz. The options — `weights`, `resolution_level`, `outputs`
     (may add "rays", the ray fan), `python`, `device`, `allow_network`, `mesh_step`,
     `points_step`, `max_stretch`, `exact_rig` ("auto", "always" or "never"), `ray_map_dir`,
-    `keep_prediction` — are given as keywords or as a `ReconstructOptions`. Raises AddonError
-    (one line) for any bad input."""
+    `keep_prediction`, `align` ("auto", "floor" or "level": stand the rig on the floor found in
+    the prediction), `scale` (a factor about the camera) — are given as keywords or as a
+    `ReconstructOptions`. Raises AddonError (one line) for any bad input."""
     job = ReconstructJob(image, camera=camera, scene=scene, progress=progress, prediction=prediction,
                          options=options, **option_fields)
     return job.run()

@@ -122,3 +122,22 @@ def load_camera_json(camera: str | os.PathLike | dict) -> dict:
             isinstance(p, (int, float)) and not isinstance(p, bool) and np.isfinite(p) for p in params):
         raise AddonError(f"{source}: camera \"params\" must be a non-empty list of finite numbers")
     return {"name": camera["name"], "params": [float(p) for p in params]}
+
+
+
+def check_align(value: Any) -> str:
+    """"auto" | "floor" | "level" (any case): how the rig is placed (layout.py)."""
+    from .floor import check_align as check
+    try:
+        return check(value)
+    except ValueError as exc:
+        raise AddonError(str(exc)) from None
+
+
+def check_scale(value: Any, what: str = "scale") -> float | None:
+    """None, or a positive finite number (a factor, or a distance in metres)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+        raise AddonError(f"{what} must be a positive number, got {value!r}")
+    return float(value)
