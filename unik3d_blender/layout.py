@@ -62,12 +62,14 @@ def _place(rig_obj: bpy.types.Object, matrix: np.ndarray) -> None:
         child.matrix_world = m @ child.matrix_parent_inverse @ child.matrix_basis
 
 
-def apply_align(rig_obj: bpy.types.Object, fit: floor.FloorFit | None, align: str) -> str:
+def apply_align(rig_obj: bpy.types.Object, fit: floor.FloorFit | None, align: str, *,
+                manual: bool = False) -> str:
     """Place the rig by `align` ("auto" | "floor" | "level") using `fit` (from `floor.fit_floor`
     or `floor.plane_through`, in the rig's current units); returns the note. Raises before
-    changing anything when `floor` has no usable plane."""
+    changing anything when `floor` has no usable plane. `manual`: the user's own plane, taken
+    as it is."""
     align = check_align(align)
-    chosen, note = decide(fit, align)
+    chosen, note = ("floor", "floor set by hand") if manual else decide(fit, align)
     if chosen == "floor":
         _place(rig_obj, floor.rig_matrix(fit.normal, fit.height))
         rig_obj["unik3d_floor_plane"] = fit.as_plane()
@@ -129,7 +131,7 @@ def set_floor_from_selection(obj: Any) -> str:
         fit = floor.plane_through(verts @ floor.CV_TO_BLENDER)   # camera-local → OpenCV (its own inverse)
     except ValueError as exc:
         raise AddonError(f"Set Floor from Selection: {exc}") from None
-    apply_align(rig_obj, fit, "floor")
+    apply_align(rig_obj, fit, "floor", manual=True)
     note = (f"floor set from {len(verts)} vertices: camera {fit.height:.2f} m above it "
             f"(RMS off-plane {fit.rms * 100:.1f} cm)")
     rig_obj["unik3d_align_note"] = note
@@ -158,7 +160,10 @@ def _scale_data(obj: bpy.types.Object, s: float, done: set) -> None:
         key = "vector" if width == 3 else "value"
         attr.data.foreach_get(key, buf)
         attr.data.foreach_set(key, buf * np.float32(s))
-    data.update()
+    if obj.type == "MESH":
+        data.update()
+    else:
+        data.update_tag()
 
 
 def scale_rig(rig_obj: bpy.types.Object, factor: float) -> None:

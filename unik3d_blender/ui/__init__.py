@@ -15,7 +15,7 @@ import bpy
 from . import camera_ops, menus, operators, panels, preferences
 
 # Modules of other parts of the add-on that add UI, relative to this package.
-OPTIONAL_MODULES: tuple[str, ...] = ("..video.ui",)
+OPTIONAL_MODULES: tuple[str, ...] = ("..video.ui", ".layout_ops")
 
 _CLASSES = (
     *operators.PROPERTY_GROUPS,
