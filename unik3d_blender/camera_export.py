@@ -54,11 +54,17 @@ def export_camera(obj: bpy.types.Object, path: str | os.PathLike, *, scene: bpy.
     The selection and active object are restored afterwards; a failed export leaves no file."""
     if obj is None or getattr(obj, "type", None) != "CAMERA":
         raise AddonError(f"{getattr(obj, 'name', obj)!r} is not a camera object")
-    if obj.data.type not in ("PERSP", "ORTHO", "PANO"):
+    if obj.data.type == "CUSTOM":
         raise AddonError(f"camera {obj.name!r} uses the exact OSL rig: switch it to the parametric "
                          "camera (Camera Rig panel) to export it")
-    kind = export_format(fmt if fmt and fmt.startswith(".") else path)
-    path = os.path.abspath(os.fspath(path))
+    if obj.data.type == "PANO":
+        # FBX would silently write it as a pinhole of the same focal length; Alembic and USD
+        # drop it. Export the plate undistorted (ST-maps) with a pinhole camera instead.
+        raise AddonError(f"camera {obj.name!r} is a {obj.data.get('unik3d_fit_kind', 'panoramic')} lens: "
+                         "FBX, Alembic and USD carry pinhole cameras only (undistort the plate with the "
+                         "ST-maps and export a pinhole camera)")
+    kind = export_format("camera" + fmt if fmt and fmt.startswith(".") else path)
+    path = check_target(path)
     scene = scene or bpy.context.scene
     view_layer = bpy.context.view_layer
     view_layer.update()   # a collection linked just now is only in the view layer after a sync
@@ -69,9 +75,12 @@ def export_camera(obj: bpy.types.Object, path: str | os.PathLike, *, scene: bpy.
     start, end, animated = _frame_range(obj, scene)
     # Into a scratch name beside the target, renamed at the end: an exporter that fails halfway
     # leaves nothing that looks like a finished file.
-    fd, tmp = tempfile.mkstemp(prefix=".unik3d_cam_", suffix=os.path.splitext(path)[1],
-                               dir=os.path.dirname(path))
-    os.close(fd)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".unik3d_cam_", suffix=os.path.splitext(path)[1],
+                                   dir=os.path.dirname(path))
+        os.close(fd)
+    except OSError as exc:
+        raise AddonError(f"{path}: cannot write the camera export there ({exc.strerror or exc})") from None
     try:
         for o in before_sel:
             o.select_set(False)
@@ -80,7 +89,8 @@ def export_camera(obj: bpy.types.Object, path: str | os.PathLike, *, scene: bpy.
         if kind == "fbx":
             result = bpy.ops.export_scene.fbx(filepath=tmp, use_selection=True, object_types={'CAMERA'},
                                               bake_anim=animated, bake_anim_use_all_actions=False,
-                                              bake_anim_use_nla_strips=False, add_leaf_bones=False)
+                                              bake_anim_use_nla_strips=False, bake_anim_step=1.0,
+                                              bake_anim_simplify_factor=0.0, add_leaf_bones=False)
         elif kind == "abc":
             result = bpy.ops.wm.alembic_export(filepath=tmp, selected=True, start=start if animated else
                                                scene.frame_current, end=end if animated else scene.frame_current,
