@@ -242,10 +242,6 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             export_camera(made["camera"], tmp["export_camera"], scene=scene,
                           fmt=os.path.splitext(targets["export_camera"])[1])
             progress.say("camera exported")
-        if stmap_dir is not None:
-            from .stmap import write_stmaps
-            written = write_stmaps(made["camera"], stmap_dir)
-            progress.say(f"ST-maps written: {', '.join(os.path.basename(w) for w in written)}")
         if "preview" in tmp:
             progress.say("rendering preview")
             preview.render_preview(tmp["preview"], scene=scene, camera=made["camera"])
@@ -253,6 +249,10 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         bpy.ops.wm.save_as_mainfile(filepath=tmp["blend"], check_existing=False)
         for key, path in tmp.items():
             os.replace(path, targets[key])
+        if stmap_dir is not None:   # last: its two files are renamed into place together
+            from .stmap import write_stmaps
+            written = write_stmaps(made["camera"], stmap_dir)
+            progress.say(f"ST-maps written: {', '.join(os.path.basename(w) for w in written)}")
     finally:
         shutil.rmtree(ray_map_dir, ignore_errors=True)
         for path in tmp.values():
