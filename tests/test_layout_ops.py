@@ -92,6 +92,9 @@ def test_set_floor_operator_in_edit_mode(bpy_fresh, gt_cases):
         assert bpy_fresh.ops.unik3d.set_floor_from_selection() == {"FINISHED"}
         bpy_fresh.ops.object.mode_set(mode="OBJECT")
         assert made["rig"]["unik3d_align"] == "floor"
+        from unik3d_blender.ui import preferences
+        assert preferences.get_settings()["align"] == "AUTO"     # new reconstructions: auto
+        assert bpy_fresh.ops.unik3d.reconstruct_image.get_rna_type().properties["align"].default == "DEFAULT"
         assert abs(made["camera"].matrix_world[2][3] - info["pose"]["height"]) < 0.02 * info["pose"]["height"]
     finally:
         addon_utils.disable("unik3d_blender", default_set=True)

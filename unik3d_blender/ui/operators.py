@@ -50,6 +50,10 @@ def operator_exists(idname: str) -> bool:
     return True
 
 
+ALIGN_CHOICES = (('DEFAULT', "Preferences", "The placement chosen in the add-on's preferences"),
+                 *preferences.ALIGNS)
+
+
 # Shared between the operator and the sidebar's settings, so both offer the same choices.
 def _reconstruct_props(owner_is_operator: bool) -> dict:
     skip = {'SKIP_SAVE'} if owner_is_operator else set()
@@ -68,6 +72,9 @@ def _reconstruct_props(owner_is_operator: bool) -> dict:
         "exact_rig": EnumProperty(name="Exact Rig", items=EXACT_RIGS, default='AUTO',
                                   description="Whether the camera becomes a Cycles OSL camera that "
                                               "reproduces every predicted ray"),
+        "align": EnumProperty(name="Align", items=ALIGN_CHOICES, default='DEFAULT',
+                              description="Stand the rig on the floor found in the prediction, or keep "
+                                          "it level"),
         "mesh_step": IntProperty(name="Mesh Step", min=0, max=64, default=0,
                                  description="Pixels between mesh vertices: 1 is full density, "
                                              "0 picks the finest step under about a million vertices"),
@@ -138,7 +145,11 @@ class UNIK3D_OT_reconstruct_image(Operator):
             context, source=self.source, filepath=self.filepath, image=self.image, camera=self.camera,
             camera_json=self.camera_json, outputs=outputs, resolution_level=self.resolution_level,
             mesh_step=self.mesh_step, settings=preferences.get_settings(context),
-            exact_rig=self.exact_rig)
+            exact_rig=self.exact_rig) | {"align": self._align(context)}
+
+    def _align(self, context) -> str:
+        choice = self.align if self.align != 'DEFAULT' else preferences.get_settings(context).get("align", "AUTO")
+        return str(choice).lower()
 
     def invoke(self, context, event):
         self.run_modal = not bpy.app.background
@@ -245,6 +256,9 @@ class UNIK3D_OT_reconstruct_image(Operator):
             names["camera"] = "camera (exact rig)"
         kinds = ", ".join(names.get(k, k) for k in ("mesh", "points", "camera", "rays")
                           if created.get(k) is not None)
+        rig_obj = created.get("rig")
+        if rig_obj is not None and rig_obj.get("unik3d_align_note"):
+            self.report({'INFO'}, f"UniK3D: {rig_obj['unik3d_align_note']}")
         self.report({'INFO'}, f"UniK3D: built {kinds or 'nothing'}{where}")
         from ..reconstruct import demo_note
         note = demo_note(created)
@@ -276,6 +290,7 @@ def draw_reconstruct_options(layout, props, context, show_source: bool = True) -
     sub = layout.row()
     sub.enabled = props.use_camera
     sub.prop(props, "exact_rig")
+    layout.prop(props, "align")
 
 
 # -- Check Worker ---------------------------------------------------------------------------------

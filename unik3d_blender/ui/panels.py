@@ -29,6 +29,7 @@ def _reconstruct_button(layout, settings, *, source: str, image: str = "") -> No
     op.camera_json = settings.camera_json
     op.use_mesh, op.use_points, op.use_camera = settings.use_mesh, settings.use_points, settings.use_camera
     op.use_rays, op.exact_rig = settings.use_rays, settings.exact_rig
+    op.align = settings.align
     op.mesh_step = settings.mesh_step
 
 

@@ -53,7 +53,12 @@ DEFAULTS: dict[str, Any] = {
     "python": "",
     "device": "cpu",
     "resolution_level": 9,
+    "align": "AUTO",
 }
+# How a new rig is placed: standing on the floor found in the prediction, or level (layout.py).
+ALIGNS = (('AUTO', "Auto", "Stand the rig on the floor when one is found, else keep it level"),
+          ('FLOOR', "Floor", "Stand the rig on the floor found in the prediction (world Z = 0)"),
+          ('LEVEL', "Level", "The camera level at the origin, looking along +Y"))
 
 
 def hub_repo(variant: str) -> str:
@@ -183,6 +188,8 @@ class UNIK3D_AddonPreferences(AddonPreferences):
     resolution_level: IntProperty(
         name="Resolution Level", min=0, max=9, default=DEFAULTS["resolution_level"],
         description="Network input size: 0 is the smallest and fastest, 9 the most detailed")
+    align: EnumProperty(name="Align", items=ALIGNS, default=DEFAULTS["align"],
+                        description="The default placement of new reconstructions")
     # Filled by "Check": what the worker said, shown under the interpreter.
     worker_status: StringProperty(name="Worker", default="", options={'SKIP_SAVE'})
 
@@ -220,6 +227,7 @@ class UNIK3D_AddonPreferences(AddonPreferences):
             box.label(text=self.worker_status, icon='INFO')
         box.prop(self, "device")
         box.prop(self, "resolution_level")
+        layout.prop(self, "align")
 
 
 def draw_licence(layout) -> None:
