@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=_number, default=None, help="rescale the rig about the camera by this factor")
     p.add_argument("--export-camera", default=None, metavar="PATH",
                    help="also export the rig camera: .fbx, .abc or .usd/.usda/.usdc (Blender's exporters)")
+    p.add_argument("--movie-clip", action="store_true",
+                   help="also make a Movie Clip of the photo whose tracking camera carries the lens (the "
+                        "best of Blender's Polynomial, Divisions, Nuke and Brown models)")
     p.add_argument("--stmap", default=None, metavar="DIR",
                    help="also write undistort/redistort ST-maps (EXR) to the fitted pinhole in DIR")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
@@ -237,6 +240,11 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             from .rig import write_camera_json
             err = write_camera_json(made["camera"], tmp["camera_json"])
             progress.say(f"camera JSON exported (worst error {err:.3f}°)")
+        if args.movie_clip:
+            if "camera" not in made:
+                raise AddonError("--movie-clip needs the camera output (add camera to --outputs)")
+            from .lens_distortion import clip_for_camera
+            progress.say("movie clip: " + clip_for_camera(made["camera"], image))
         if "export_camera" in tmp:
             from .camera_export import export_camera
             export_camera(made["camera"], tmp["export_camera"], scene=scene,

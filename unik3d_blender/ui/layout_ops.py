@@ -153,6 +153,34 @@ class UNIK3D_OT_export_stmaps(Operator):
         return {'FINISHED'}
 
 
+class UNIK3D_OT_make_movie_clip(Operator):
+    """Make a Movie Clip of the photo whose tracking camera carries the lens: focal length,
+    principal point and the best of Blender's distortion models fitted to the predicted rays"""
+    bl_idname = "unik3d.make_movie_clip"
+    bl_label = "Make Movie Clip"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context) -> bool:
+        return _rig_camera(_rig_of(context.active_object)) is not None
+
+    def execute(self, context):
+        from .. import lens_distortion
+        cam = _rig_camera(_rig_of(context.active_object))
+        bg = cam.data.background_images[0].image if len(cam.data.background_images) else None
+        path = bpy.path.abspath(bg.filepath) if bg is not None and bg.filepath else ""
+        try:
+            if not path or not os.path.isfile(path):
+                raise AddonError("the photo is not a file on disk (packed or generated): save it as "
+                                 "an image file first")
+            line = lens_distortion.clip_for_camera(cam, path)
+        except AddonError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        self.report({'WARNING'} if line.startswith("skipped") else {'INFO'}, f"UniK3D movie clip: {line}")
+        return {'FINISHED'}
+
+
 class UNIK3D_PT_layout(Panel):
     """Layout tools for the active UniK3D reconstruction."""
     bl_label = "Layout"
@@ -182,6 +210,7 @@ class UNIK3D_PT_layout(Panel):
         col.separator()
         col.operator("unik3d.export_rig_camera", icon='EXPORT')
         col.operator("unik3d.export_stmaps", icon='IMAGE_DATA')
+        col.operator("unik3d.make_movie_clip", icon='TRACKER')
 
 
 def _edit_menu(self, context) -> None:
@@ -206,4 +235,5 @@ def unregister() -> None:
 
 
 CLASSES = (UNIK3D_OT_set_floor_from_selection, UNIK3D_OT_set_scale_from_two_points,
-           UNIK3D_OT_export_rig_camera, UNIK3D_OT_export_stmaps, UNIK3D_PT_layout)
+           UNIK3D_OT_export_rig_camera, UNIK3D_OT_export_stmaps, UNIK3D_OT_make_movie_clip,
+           UNIK3D_PT_layout)
