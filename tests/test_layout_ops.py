@@ -186,3 +186,33 @@ def test_scale_needs_exactly_two_vertices(bpy_fresh, gt_cases):
     with pytest.raises(AddonError, match="needs exactly 2 selected vertices, got 3"):
         layout.set_scale_from_two_points(made["mesh"], 1.0)
     assert _snapshot(made) == before
+
+
+def test_cli_scale_and_bad_scale(gt_cases, tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    from synth.writer import write_png
+    root = Path(__file__).resolve().parents[1]
+    path, info = gt_cases["outdoor_pano"]
+    image = tmp_path / "plate.png"
+    write_png(image, np.load(path)["image"])
+    env = dict(os.environ, PYTHONPATH=str(root))
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "unik3d_blender", str(image), "--from-prediction", str(path),
+                               "--exact-rig", "never", *args], capture_output=True, text=True, timeout=300,
+                              cwd=tmp_path, env=env)
+    res = cli("--align", "floor", "--scale", "2", "-o", str(tmp_path / "a.blend"))
+    assert res.returncode == 0, res.stderr[-2000:]
+    h = info["pose"]["height"]
+    assert f"camera {h:.2f} m above it" in res.stderr
+    import bpy
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "a.blend"))
+    rig = next(o for o in bpy.data.objects if o.get("unik3d_align"))
+    assert rig["unik3d_scale"] == pytest.approx(2.0)
+    assert rig.matrix_world[2][3] == pytest.approx(2 * h, rel=0.02)
+    bad = cli("--scale", "-1", "-o", str(tmp_path / "b.blend"))
+    assert bad.returncode == 2 and bad.stderr.strip() == "error: scale must be a positive number, got -1"
+    assert not (tmp_path / "b.blend").exists()

@@ -190,6 +190,11 @@ def scale_rig(rig_obj: bpy.types.Object, factor: float) -> None:
         rig_obj["unik3d_floor_plane"] = list(map(float, n_cv)) + [h * factor]
         rig_obj["unik3d_camera_height"] = h * factor
     rig_obj["unik3d_scale"] = float(rig_obj.get("unik3d_scale", 1.0)) * factor
+    note = str(rig_obj.get("unik3d_align_note", ""))
+    if note:
+        height = rig_obj.get("unik3d_camera_height")
+        rig_obj["unik3d_align_note"] = note + f"; scaled ×{factor:.4g}" + (
+            f" (camera now {height:.2f} m above the floor)" if height is not None else "")
 
 
 def set_scale_from_two_points(obj: Any, distance: float) -> float:
