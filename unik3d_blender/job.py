@@ -20,7 +20,7 @@ import bpy
 from . import build, validate, worker_client
 from .errors import AddonError
 from .lens import camera_rays
-from .materials import linear_to_srgb_u8
+from .materials import image_pixels_u8
 from .options import ReconstructOptions
 from .prebuild import prebuild
 from .prediction import Prediction
@@ -36,22 +36,6 @@ def image_name(image: Any) -> str:
         base = os.path.basename(os.fspath(image))
     stem, ext = os.path.splitext(base)
     return (stem if ext and stem else base) or "UniK3D"
-
-
-def _image_pixels_u8(img: bpy.types.Image) -> np.ndarray:
-    """An image datablock's pixels as H×W×3 uint8 sRGB, top row first."""
-    w, h = img.size
-    if w == 0 or h == 0:
-        raise AddonError(f"image {img.name!r} has no pixels (missing file or unsupported format)")
-    ch = img.channels
-    buf = np.empty(w * h * ch, np.float32)
-    img.pixels.foreach_get(buf)
-    px = buf.reshape(h, w, ch)[::-1]
-    rgb = px[..., :3] if ch >= 3 else np.repeat(px[..., :1], 3, axis=2)
-    if img.is_float and img.colorspace_settings.name not in ("Non-Color", "sRGB"):
-        # Float buffers are scene-linear: back to sRGB as a photo would be.
-        return np.ascontiguousarray(linear_to_srgb_u8(rgb))
-    return np.ascontiguousarray(np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8))
 
 
 def _datablock_file(img: bpy.types.Image) -> str | None:
@@ -143,7 +127,7 @@ class ReconstructJob:
             image_arg = self.image_path
             size = None
         else:
-            pixels = _image_pixels_u8(self.datablock)
+            pixels = image_pixels_u8(self.datablock)
             image_arg = os.path.join(self.tmpdir, "image.npy")
             np.save(image_arg, pixels)
             size = (pixels.shape[1], pixels.shape[0])
@@ -354,7 +338,8 @@ class ReconstructJob:
                 self.prediction, self.name, self.outputs, scene=self.scene, mesh_step=self.mesh_step,
                 points_step=self.points_step, max_stretch=self.max_stretch, image=self._reusable_image(),
                 progress=self.progress, metadata=meta, exact_rig=self.exact_rig,
-                ray_map_dir=self.ray_map_dir, prebuilt=self.prebuilt)
+                ray_map_dir=self.ray_map_dir, prebuilt=self.prebuilt, align=self.options.align,
+                scale=self.options.scale)
             self.prebuilt = None   # owned (used or removed) by the build, also when it failed
             self.timings["build"] = time.perf_counter() - t
             self.timings["total"] = time.perf_counter() - self._t0

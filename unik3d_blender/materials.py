@@ -12,6 +12,7 @@ import numpy as np
 import bpy
 
 from . import compat
+from .errors import AddonError
 
 
 def srgb_to_linear(rgb_u8: np.ndarray) -> np.ndarray:
@@ -30,6 +31,22 @@ def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
 def linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
     """Linear float → uint8 sRGB, rounded."""
     return np.clip(np.rint(linear_to_srgb(linear) * 255.0), 0, 255).astype(np.uint8)
+
+
+def image_pixels_u8(img: bpy.types.Image) -> np.ndarray:
+    """An image datablock's pixels as H×W×3 uint8 sRGB, top row first."""
+    w, h = img.size
+    if w == 0 or h == 0:
+        raise AddonError(f"image {img.name!r} has no pixels (missing file or unsupported format)")
+    ch = img.channels
+    buf = np.empty(w * h * ch, np.float32)
+    img.pixels.foreach_get(buf)
+    px = buf.reshape(h, w, ch)[::-1]
+    rgb = px[..., :3] if ch >= 3 else np.repeat(px[..., :1], 3, axis=2)
+    if img.is_float and img.colorspace_settings.name not in ("Non-Color", "sRGB"):
+        # Float buffers are scene-linear: back to sRGB as a photo would be.
+        return np.ascontiguousarray(linear_to_srgb_u8(rgb))
+    return np.ascontiguousarray(np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8))
 
 
 def new_image(name: str, rgb: np.ndarray, pack: bool = True) -> bpy.types.Image:

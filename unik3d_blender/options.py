@@ -31,6 +31,8 @@ class ReconstructOptions:
     keep_prediction: str | None = None      # also copy the raw prediction .npz here
     worker_root: str | None = None          # the folder holding model/ (default: this extension)
     runtime_dir: str | None = None          # the managed runtime's folder, used when no `python`
+    align: str = "level"                    # auto | floor | level: stand the rig on its floor
+    scale: float | None = None              # rescale the rig about the camera by this factor
 
     def __post_init__(self) -> None:
         checked = {
@@ -43,6 +45,8 @@ class ReconstructOptions:
             "points_step": validate.check_step(self.points_step, "point step"),
             "max_stretch": validate.check_max_stretch(self.max_stretch),
             "exact_rig": check_exact_rig(self.exact_rig),
+            "align": validate.check_align(self.align),
+            "scale": validate.check_scale(self.scale),
         }
         for key in ("python", "ray_map_dir", "keep_prediction", "worker_root", "runtime_dir"):
             value = getattr(self, key)

@@ -9,6 +9,8 @@ existing rig camera between the two and `write_camera_json` exports it as the of
 """
 from __future__ import annotations
 
+import json
+
 import math
 import os
 import tempfile
@@ -154,6 +156,13 @@ def _rig_camera(obj: Any) -> bpy.types.Object:
         raise AddonError(f"{name!r} is not a UniK3D camera (reconstruct an image with the camera output)"
                          if name else "no UniK3D camera chosen")
     return obj
+
+
+def rig_resolution(obj: Any) -> tuple[int, int]:
+    """(W, H) a UniK3D camera was fitted at (the photo's size)."""
+    stored = _rig_camera(obj).data.get("unik3d_parametric")
+    w, h = json.loads(stored)["resolution"]
+    return int(w), int(h)
 
 
 def set_exact_rig(obj: Any, exact: bool) -> bpy.types.Object:
