@@ -16,6 +16,7 @@ from bpy.types import Operator, Panel
 from .. import compat
 from ..errors import AddonError
 from ..ui import preferences, progress
+from . import clip_ui
 
 # The one strip run the UI is doing (the worker answers one request at a time).
 _RUNNING: dict = {"op": None, "status": ""}
@@ -241,7 +242,8 @@ class UNIK3D_PT_strip_view3d(Panel):
         _draw_strip_box(self.layout, context)
 
 
-CLASSES = (UNIK3D_OT_reconstruct_strip, UNIK3D_PT_strip_sequencer, UNIK3D_PT_strip_view3d)
+CLASSES = (UNIK3D_OT_reconstruct_strip, UNIK3D_PT_strip_sequencer, UNIK3D_PT_strip_view3d,
+           *clip_ui.CLASSES)
 
 
 # The Sequencer's Strip menu entry is ui/menus.py's: it shows once this operator is registered.

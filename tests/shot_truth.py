@@ -1,0 +1,137 @@
+"""An analytic set seen by a moving pinhole camera, with exact ground truth (numpy only).
+
+The set is the inside of a room with two solid boxes standing on its floor. Everything is
+ray-cast in closed form, so a frame's "prediction" (per-pixel points along the pixel rays, as the
+worker writes them) is exact, and so are the projections of points on the set (tracks).
+
+Conventions: world space is Blender's (Z up); the camera looks down its local −Z with +Y up
+(a Blender camera); predictions are in the OpenCV camera frame (x right, y down, z forward) at
+pixel centres (col + 0.5, row + 0.5), as `model.video.predict_frames` writes them.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+ROOM = (np.array([-4.0, -1.0, -1.5]), np.array([4.0, 9.0, 2.5]))
+BOXES = ((np.array([-1.6, 3.0, -1.5]), np.array([-0.4, 4.0, 0.1])),
+         (np.array([0.7, 4.6, -1.5]), np.array([1.9, 5.6, 0.7])))
+CV_TO_LOCAL = np.array([1.0, -1.0, -1.0])
+# Camera local axes in world space when looking along world +Y: x → +X, y (up) → +Z, z → −Y.
+LOOK_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _slabs(origin: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dirs
+        t1 = (lo - origin) * inv
+        t2 = (hi - origin) * inv
+    near = np.nanmax(np.minimum(t1, t2), axis=-1)
+    far = np.nanmin(np.maximum(t1, t2), axis=-1)
+    return near, far
+
+
+def ray_distance(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Distance along unit world directions `dirs` (..., 3) from `origin` to the first surface."""
+    origin = np.asarray(origin, np.float64)
+    dirs = np.asarray(dirs, np.float64)
+    _, best = _slabs(origin, dirs, *ROOM)  # inside the room: where the ray leaves it
+    for lo, hi in BOXES:
+        near, far = _slabs(origin, dirs, lo, hi)
+        hit = (near <= far) & (near > 1e-9)
+        best = np.where(hit & (near < best), near, best)
+    return best
+
+
+@dataclass
+class Truth:
+    """A moving camera in the set: `n` frames of `width`×`height`, focal `f_px` pixels."""
+    n: int = 12
+    width: int = 64
+    height: int = 48
+    f_px: float = 56.0
+    yaw_deg: float = 2.0           # per frame, so the view turns as it travels
+    step: tuple = (0.12, 0.05, 0.02)
+    start: tuple = (-0.7, 0.0, 0.0)
+
+    def camera_matrix(self, frame: int) -> np.ndarray:
+        """Camera-to-world 4×4 (Blender camera axes) at 1-based `frame`."""
+        i = frame - 1
+        m = np.eye(4)
+        m[:3, :3] = _rot_z(np.radians(self.yaw_deg * i - 6.0)) @ LOOK_Y
+        m[:3, 3] = np.array(self.start) + i * np.array(self.step)
+        return m
+
+    def rays_cv(self) -> np.ndarray:
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        d = np.stack([(u - self.width / 2) / self.f_px, (v - self.height / 2) / self.f_px,
+                      np.ones_like(u)], -1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def prediction(self, frame: int) -> dict:
+        """What an exact network would predict for `frame`: points (H, W, 3) and rays."""
+        rays = self.rays_cv()
+        m = self.camera_matrix(frame)
+        world = (rays * CV_TO_LOCAL) @ m[:3, :3].T
+        dist = ray_distance(m[:3, 3], world)
+        return {"points": (rays * dist[..., None]).astype(np.float32),
+                "rays": rays.astype(np.float32),
+                "confidence": np.zeros(dist.shape, np.float32)}
+
+    def world_points(self, frame: int) -> np.ndarray:
+        """The set's surface points seen at every pixel of `frame`, in world space (H·W, 3)."""
+        m = self.camera_matrix(frame)
+        p = self.prediction(frame)["points"].reshape(-1, 3).astype(np.float64) * CV_TO_LOCAL
+        return p @ m[:3, :3].T + m[:3, 3]
+
+    def project(self, frame: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pixel xy (N, 2) with y down from the top edge, visible (N,)) of world points."""
+        m = self.camera_matrix(frame)
+        local = (np.asarray(points) - m[:3, 3]) @ m[:3, :3]
+        z = -local[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = self.width / 2 + self.f_px * local[:, 0] / z
+            y = self.height / 2 - self.f_px * local[:, 1] / z
+        inside = (z > 0.05) & (x > 1) & (x < self.width - 1) & (y > 1) & (y < self.height - 1)
+        dirs = np.asarray(points) - m[:3, 3]
+        dist = np.linalg.norm(dirs, axis=1)
+        seen = ray_distance(m[:3, 3], dirs / dist[:, None])
+        return np.stack([x, y], 1), inside & (np.abs(seen - dist) < 1e-6 * np.maximum(dist, 1))
+
+    def track_points(self, count: int = 40, seed: int = 0) -> np.ndarray:
+        """Points on the set, picked at random pixels of the first and middle frames."""
+        rng = np.random.default_rng(seed)
+        out = []
+        for frame in (1, (self.n + 1) // 2):
+            world = self.world_points(frame)
+            out.append(world[rng.choice(len(world), count // 2, replace=False)])
+        return np.concatenate(out)
+
+
+def truth_runner(truth: Truth, scale: float = 1.0, emit_confidence: bool = False):
+    """A `runner(request, on_event)` writing the exact prediction of every requested frame (times
+    `scale`, to play a network that is wrong by a constant factor)."""
+
+    def runner(request: dict, on_event) -> dict:
+        os.makedirs(request["out_dir"], exist_ok=True)
+        for i, v in enumerate(request["frames"]):
+            pred = truth.prediction(int(v))
+            arrays = {"points": pred["points"] * np.float32(scale), "rays": pred["rays"],
+                      "frame": np.int64(v)}
+            if emit_confidence:
+                arrays["confidence"] = pred["confidence"]
+            path = os.path.join(request["out_dir"], f"frame_{int(v):06d}.npz")
+            np.savez(path + ".tmp.npz", **arrays)
+            os.replace(path + ".tmp.npz", path)
+            on_event({"event": "frame", "frame": int(v), "done": i + 1,
+                      "total": len(request["frames"])})
+        return {"ok": True}
+
+    return runner
