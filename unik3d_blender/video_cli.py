@@ -1,7 +1,8 @@
 """Headless video reconstruction (farm friendly), reached through `python -m unik3d_blender`.
 
     python -m unik3d_blender VIDEO --frames A-B [--step S] [--lock-lens] [--lens-frames A-B]
-        [--weights W] [--resolution-level L] [--python P] [--cache DIR] -o SHOT.blend
+        [--weights W] [--resolution-level L] [--python P] [--cache DIR]
+        [--open TRACKED.blend --along-camera NAME] -o SHOT.blend
     python -m unik3d_blender --combine CACHE_DIR -o SHOT.blend
 
 Frame N is the N-th frame of the video (1-based, as Blender numbers a strip placed at frame 1)
@@ -85,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-vertices", type=int, default=None, help="grid size per frame")
     p.add_argument("--cache", help="cache folder (default <folder of -o>/<video name>_unik3d)")
     p.add_argument("--combine", metavar="CACHE_DIR", help="join finished chunks into one shot")
+    p.add_argument("--open", metavar="BLEND", help="start from this .blend (e.g. the one with the "
+                                               "tracked camera) instead of an empty file")
+    p.add_argument("--along-camera", metavar="NAME",
+                   help="follow this animated camera (in --open's file): geometry in world space")
     p.add_argument("-o", "--output", required=True, help="the .blend to write")
     return p
 
@@ -157,7 +162,12 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         return _fail("bpy is not available: run with Blender's Python or install the bpy module")
     try:
-        bpy.ops.wm.read_homefile(use_empty=True)
+        if args.open:
+            if not os.path.isfile(args.open):
+                return _fail(f"--open {args.open}: .blend file not found")
+            bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.open))
+        else:
+            bpy.ops.wm.read_homefile(use_empty=True)
         if args.combine:
             return _combine(args, out, outputs)
         if not args.video:
@@ -203,7 +213,8 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
             python=args.python, weights=args.weights, device=args.device, scene=scene,
             blend_dir=None, on_progress=_progress(start), resolution_level=args.resolution_level,
             lock_lens=args.lock_lens, lens_samples=args.lens_samples, outputs=outputs,
-            max_vertices=args.max_vertices or DEFAULT_MAX_VERTICES, job_out=(holder := {}))
+            max_vertices=args.max_vertices or DEFAULT_MAX_VERTICES, along_camera=args.along_camera,
+            job_out=(holder := {}))
     except (KeyboardInterrupt, Cancelled):
         interrupted = True
         summary = holder["job"].summary() if holder.get("job") else None

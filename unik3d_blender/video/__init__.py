@@ -15,6 +15,7 @@ from typing import Callable
 import bpy
 
 from ..errors import AddonError
+from . import along as _along
 from . import shot as _shot
 from . import strip as _strip
 from .grid import DEFAULT_MAX_VERTICES
@@ -46,9 +47,11 @@ def make_strip_job(strip=None, scene=None, *, frame_start: int | None = None,
                    outputs: tuple[str, ...] = ("mesh", "points", "camera"), lock_lens: bool = False,
                    lens_samples: int = 5, cache_dir: str | os.PathLike | None = None,
                    max_vertices: int = DEFAULT_MAX_VERTICES, keep_npz: bool = False,
-                   model_key: str = "default") -> _shot.ShotJob:
-    """The ShotJob for a strip (default: the scene's active strip), checked; nothing built yet."""
+                   model_key: str = "default", along_camera: str | None = None) -> _shot.ShotJob:
+    """The ShotJob for a strip (default: the scene's active strip), checked; nothing built yet.
+    `along_camera`: name of an animated camera the shot follows into world space (along.py)."""
     scene = scene or bpy.context.scene
+    camera = _along.check_camera(scene, along_camera)
     if strip is None:
         source = _strip.active_source(scene)
     else:
@@ -59,7 +62,7 @@ def make_strip_job(strip=None, scene=None, *, frame_start: int | None = None,
                          resolution_level=resolution_level, lock_lens=lock_lens,
                          lens_samples=lens_samples, max_vertices=max_vertices, outputs=outputs,
                          keep_npz=keep_npz, model_key=model_key, scene=scene,
-                         blend_dir=_blend_dir())
+                         blend_dir=_blend_dir(), along_camera=camera)
 
 
 def _default_runner(python, weights, device, allow_network) -> _shot.Runner:
@@ -87,7 +90,7 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
                       n_frames: int | None = None, lens_frames: list[int] | None = None,
                       runner: _shot.Runner | None = None, python: str | None = None,
                       weights: str | None = None, device: str = "cpu", allow_network: bool = False,
-                      scene=None, blend_dir: str | None = None,
+                      scene=None, blend_dir: str | None = None, along_camera: str | None = None,
                       on_progress: Callable[[_shot.ShotJob], None] | None = None,
                       job_out: dict | None = None, **options) -> dict:
     """Headless: reconstruct video frames (1-based, keyed on the same timeline frames).
@@ -98,6 +101,7 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
     path = os.path.abspath(os.fspath(path))
     if not os.path.isfile(path):
         raise AddonError(f"{path}: video file not found")
+    camera = _along.check_camera(scene or bpy.context.scene, along_camera)
     if n_frames is None:
         n_frames = _movie_frames(path)
     # No frame rate here: the worker's reply carries the one PyAV reads.
@@ -116,7 +120,7 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
     options.setdefault("model_key", _model_key(weights))
     job = _shot.ShotJob(source, list(frames), list(frames), cache, name=Path(path).stem, step=step,
                         lens_frames=lens_frames, scene=scene or bpy.context.scene,
-                        blend_dir=blend_dir, **options)
+                        blend_dir=blend_dir, along_camera=camera, **options)
     if job_out is not None:
         job_out["job"] = job
     runner = runner or _default_runner(python, weights, device, allow_network)

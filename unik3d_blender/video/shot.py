@@ -31,7 +31,7 @@ import bpy
 
 from ..camera_fit import fit_pinhole
 from ..errors import AddonError
-from . import build, pc2
+from . import along, build, pc2
 from .grid import DEFAULT_MAX_VERTICES, Grid, auto_stride
 from .strip import Source
 
@@ -117,6 +117,7 @@ class ShotJob:
     build_objects: bool = True
     scene: object = None
     blend_dir: str | None = None
+    along_camera: object = None    # an animated camera the rig follows (checked by along.py)
     # -- state --
     meta: dict = field(default_factory=dict)
     objects: dict | None = None
@@ -275,6 +276,7 @@ class ShotJob:
             build.attach_cache(found["mesh"], cache, self.timeline[0], self.step)
             if not resume and found.get("camera") is not None:
                 build.clear_lens_keys(found["camera"].data)
+            along.attach(found["rig"], self.along_camera)
             return
         if positions is None:
             # Resuming into a file without the objects: rebuild them from the cache.
@@ -288,6 +290,7 @@ class ShotJob:
         self.objects = build.build_objects(
             self.name, self.grid, positions, footprint, texture, cache, self.timeline[0],
             self.step, scene, outputs=self.outputs, created=self.created)
+        along.attach(self.objects["rig"], self.along_camera)
         cam = self.objects.get("camera")
         if cam is not None:
             records = self.meta.get("records", [])

@@ -68,6 +68,10 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         ("120000", "Medium", "About 120k vertices per frame"),
         ("500000", "High", "About 500k vertices per frame (large cache)"),
     ])
+    along_camera: StringProperty(
+        name="Along Camera", default="",
+        description="An animated (tracked) camera the shot follows, so each frame's geometry lands "
+                    "in world space; empty: a static rig")
     run_modal: BoolProperty(default=False, options={'HIDDEN', 'SKIP_SAVE'})
 
     @classmethod
@@ -100,6 +104,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         sub.enabled = self.lock_lens
         sub.prop(self, "lens_samples")
         layout.prop(self, "cache_dir")
+        layout.prop_search(self, "along_camera", context.scene, "objects")
 
     def _job(self, context):
         from . import _model_key, make_strip_job
@@ -115,7 +120,8 @@ class UNIK3D_OT_reconstruct_strip(Operator):
                              resolution_level=level, outputs=outputs, lock_lens=self.lock_lens,
                              lens_samples=self.lens_samples, cache_dir=self.cache_dir or None,
                              max_vertices=int(self.density),
-                             model_key=_model_key(settings["weights"]))
+                             model_key=_model_key(settings["weights"]),
+                             along_camera=self.along_camera or None)
         return job, settings
 
     def invoke(self, context, event):
