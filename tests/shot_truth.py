@@ -38,16 +38,22 @@ def _slabs(origin: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return near, far
 
 
-def ray_distance(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+def ray_distance(origin: np.ndarray, dirs: np.ndarray, boxes=BOXES) -> np.ndarray:
     """Distance along unit world directions `dirs` (..., 3) from `origin` to the first surface."""
     origin = np.asarray(origin, np.float64)
     dirs = np.asarray(dirs, np.float64)
     _, best = _slabs(origin, dirs, *ROOM)  # inside the room: where the ray leaves it
-    for lo, hi in BOXES:
+    for lo, hi in boxes:
         near, far = _slabs(origin, dirs, lo, hi)
         hit = (near <= far) & (near > 1e-9)
         best = np.where(hit & (near < best), near, best)
     return best
+
+
+def colour(world: np.ndarray) -> np.ndarray:
+    """sRGB uint8 of the set's surface at world points: a 0.5 m checker of two colours."""
+    parity = (np.floor(np.asarray(world) * 2.0).astype(np.int64).sum(-1) % 2).astype(bool)
+    return np.where(parity[..., None], np.uint8([200, 80, 40]), np.uint8([40, 120, 200]))
 
 
 @dataclass
@@ -60,6 +66,14 @@ class Truth:
     yaw_deg: float = 2.0           # per frame, so the view turns as it travels
     step: tuple = (0.12, 0.05, 0.02)
     start: tuple = (-0.7, 0.0, 0.0)
+    # A box that moves through the set (lo, hi, displacement per frame), or None: static set.
+    mover: tuple | None = None
+
+    def boxes(self, frame: int) -> tuple:
+        if self.mover is None:
+            return BOXES
+        lo, hi, step = (np.asarray(a, np.float64) for a in self.mover)
+        return BOXES + ((lo + (frame - 1) * step, hi + (frame - 1) * step),)
 
     def camera_matrix(self, frame: int) -> np.ndarray:
         """Camera-to-world 4×4 (Blender camera axes) at 1-based `frame`."""
@@ -80,9 +94,10 @@ class Truth:
         rays = self.rays_cv()
         m = self.camera_matrix(frame)
         world = (rays * CV_TO_LOCAL) @ m[:3, :3].T
-        dist = ray_distance(m[:3, 3], world)
+        dist = ray_distance(m[:3, 3], world, self.boxes(frame))
+        hit = m[:3, 3] + world * dist[..., None]
         return {"points": (rays * dist[..., None]).astype(np.float32),
-                "rays": rays.astype(np.float32),
+                "rays": rays.astype(np.float32), "image": colour(hit),
                 "confidence": np.zeros(dist.shape, np.float32)}
 
     def world_points(self, frame: int) -> np.ndarray:
@@ -102,7 +117,7 @@ class Truth:
         inside = (z > 0.05) & (x > 1) & (x < self.width - 1) & (y > 1) & (y < self.height - 1)
         dirs = np.asarray(points) - m[:3, 3]
         dist = np.linalg.norm(dirs, axis=1)
-        seen = ray_distance(m[:3, 3], dirs / dist[:, None])
+        seen = ray_distance(m[:3, 3], dirs / dist[:, None], self.boxes(frame))
         return np.stack([x, y], 1), inside & (np.abs(seen - dist) < 1e-6 * np.maximum(dist, 1))
 
     def track_points(self, count: int = 40, seed: int = 0) -> np.ndarray:
@@ -124,7 +139,7 @@ def truth_runner(truth: Truth, scale: float = 1.0, emit_confidence: bool = False
         for i, v in enumerate(request["frames"]):
             pred = truth.prediction(int(v))
             arrays = {"points": pred["points"] * np.float32(scale), "rays": pred["rays"],
-                      "frame": np.int64(v)}
+                      "image": pred["image"], "frame": np.int64(v)}
             if emit_confidence:
                 arrays["confidence"] = pred["confidence"]
             path = os.path.join(request["out_dir"], f"frame_{int(v):06d}.npz")
@@ -135,3 +150,16 @@ def truth_runner(truth: Truth, scale: float = 1.0, emit_confidence: bool = False
         return {"ok": True}
 
     return runner
+
+
+def surface_distance(points: np.ndarray, boxes=BOXES) -> np.ndarray:
+    """Distance from points inside the room to the nearest surface of the set (walls, boxes)."""
+    p = np.asarray(points, np.float64)
+    lo, hi = ROOM
+    best = np.min(np.concatenate([p - lo, hi - p], axis=1), axis=1)
+    best = np.abs(best)
+    for blo, bhi in boxes:
+        outside = np.linalg.norm(np.maximum(np.maximum(blo - p, p - bhi), 0.0), axis=1)
+        inside = np.min(np.concatenate([p - blo, bhi - p], axis=1), axis=1)
+        best = np.minimum(best, np.where(outside > 0, outside, np.abs(inside)))
+    return best

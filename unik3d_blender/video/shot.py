@@ -31,7 +31,7 @@ import bpy
 
 from ..camera_fit import fit_pinhole
 from ..errors import AddonError
-from . import along, build, pc2
+from . import along, attrs, build, pc2
 from .grid import DEFAULT_MAX_VERTICES, Grid, auto_stride
 from .strip import Source
 
@@ -137,6 +137,7 @@ class ShotJob:
         self.pc2_path = self.cache_dir / f"{self.tag}.pc2"
         self.meta_path = self.cache_dir / f"{self.tag}.json"
         self.records_path = records_path(self.meta_path)
+        self.attrs_path = attrs.path_for(self.pc2_path)
         # Worker outputs are only reused for the same network, resolution and lens mode.
         digest = hashlib.sha1(self.model_key.encode("utf-8")).hexdigest()[:8]
         key = f"r{self.resolution_level}" + ("_lock" if self.lock_lens else "") + f"_{digest}"
@@ -175,7 +176,7 @@ class ShotJob:
         else:
             # Other settings for this range: start over. Only this range's files go (a chunk of
             # the same shot may be running into the same folder).
-            stale = [self.pc2_path, self.meta_path, self.records_path]
+            stale = [self.pc2_path, self.meta_path, self.records_path, self.attrs_path]
             stale += [self.npz_dir / f"frame_{n:06d}.npz" for n in self.video_frames]
             for path in stale:
                 if path.exists():
@@ -194,7 +195,7 @@ class ShotJob:
                 "out_dir": str(self.npz_dir), "lock_lens": bool(self.lock_lens),
                 "lens_samples": int(self.lens_samples),
                 "lens_frames": list(self.lens_frames or self.video_frames),
-                "keys": ["points", "intrinsics"]}
+                "keys": ["points", "intrinsics", "image", "confidence"]}
 
     # -- ingest --------------------------------------------------------------------------------
     def on_event(self, msg: dict) -> None:
@@ -220,6 +221,8 @@ class ShotJob:
                 if "frame" in data.files and int(data["frame"]) != n:
                     raise AddonError(f"{path}: holds frame {int(data['frame'])}, expected {n}")
                 points = data["points"]
+                image = data["image"] if "image" in data.files else None
+                confidence = data["confidence"] if "confidence" in data.files else None
         except (OSError, ValueError, KeyError) as exc:
             raise AddonError(f"{path}: not a readable frame ({exc})") from None
         h, w = points.shape[:2]
@@ -234,6 +237,7 @@ class ShotJob:
             if self.writer.samples > self.done:
                 self.writer.truncate(self.done)
         self.writer.append(positions)
+        attrs.append(self.attrs_path, self.grid, image, confidence, self.done)
         try:
             lens = fit_pinhole(points)  # the points' directions are the rays
         except AddonError:  # no forward-looking rays this frame: leave the lens unkeyed

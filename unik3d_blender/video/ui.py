@@ -16,7 +16,7 @@ from bpy.types import Operator, Panel
 from .. import compat
 from ..errors import AddonError
 from ..ui import preferences, progress
-from . import clip_ui
+from . import clip_ui, fuse_ui
 
 # The one strip run the UI is doing (the worker answers one request at a time).
 _RUNNING: dict = {"op": None, "status": ""}
@@ -223,6 +223,7 @@ def _draw_strip_box(layout, context) -> None:
         layout.label(text=f"{strip.name}: frames {int(strip.frame_final_start)}-"
                           f"{int(strip.frame_final_end) - 1}", icon='SEQUENCE')
     layout.operator(UNIK3D_OT_reconstruct_strip.bl_idname, icon='SEQUENCE')
+    layout.operator(fuse_ui.UNIK3D_OT_fuse_shot.bl_idname, icon='OUTLINER_DATA_POINTCLOUD')
 
 
 class UNIK3D_PT_strip_sequencer(Panel):
@@ -249,7 +250,7 @@ class UNIK3D_PT_strip_view3d(Panel):
 
 
 CLASSES = (UNIK3D_OT_reconstruct_strip, UNIK3D_PT_strip_sequencer, UNIK3D_PT_strip_view3d,
-           *clip_ui.CLASSES)
+           *clip_ui.CLASSES, *fuse_ui.CLASSES)
 
 
 # The Sequencer's Strip menu entry is ui/menus.py's: it shows once this operator is registered.

@@ -1,0 +1,189 @@
+"""One cloud for the shot: every N-th frame fused in world space along a tracked camera.
+
+The shot is the analytic set (tests/shot_truth) seen along a keyed camera, with exact predictions:
+the fused cloud must lie on the set (accuracy), cover what the fused frames saw (completeness),
+carry the set's colours, drop a box that moves through the set (agreement filter), and weigh
+colours by confidence (larger = less reliable).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("av")
+bpy = pytest.importorskip("bpy")
+cKDTree = pytest.importorskip("scipy.spatial").cKDTree
+
+from tests.shot_truth import Truth, colour, surface_distance, truth_runner  # noqa: E402
+from tests.test_shot_along import START, keyed_camera  # noqa: E402
+from tests.test_video import make_clip  # noqa: E402
+from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
+from unik3d_blender import compat  # noqa: E402
+from unik3d_blender import video as uvideo  # noqa: E402
+from unik3d_blender.errors import AddonError  # noqa: E402
+from unik3d_blender.video import fuse, shot_cloud  # noqa: E402
+
+VOXEL = 0.05
+MOVER = ((-1.3, 2.2, -1.5), (-1.0, 2.5, 0.3), (0.35, 0.0, 0.0))  # jumps 0.35 m a frame
+
+
+def _shot(tmp_path, truth: Truth):
+    movie = make_clip(tmp_path / "plate.mkv", n=truth.n)
+    scene = bpy.context.scene
+    strip = add_movie(scene, movie, frame_start=START)
+    keyed_camera(scene, truth)
+    summary = uvideo.reconstruct_strip(strip, scene, runner=truth_runner(truth),
+                                       cache_dir=str(tmp_path / "c"), along_camera="Tracked")
+    return scene, summary
+
+
+def _cloud_positions(obj) -> np.ndarray:
+    dg = bpy.context.evaluated_depsgraph_get()
+    geom = obj.evaluated_get(dg).evaluated_geometry()
+    pc = geom.pointcloud
+    pos = np.zeros(len(pc.points) * 3, np.float32)
+    pc.attributes["position"].data.foreach_get("vector", pos)
+    return pos.reshape(-1, 3)
+
+
+def test_fused_cloud_lies_on_the_set_and_covers_it(bpy_fresh, tmp_path):
+    truth = Truth(n=8)
+    scene, summary = _shot(tmp_path, truth)
+    ply = tmp_path / "shot.ply"
+    before = scene.frame_current
+    out = shot_cloud.fuse_shot(summary["meta"], scene, every=2, voxel=VOXEL, ply_path=ply)
+    assert scene.frame_current == before and out["frames"] == 4
+    obj = out["object"]
+    assert obj.type == ("POINTCLOUD" if compat.HAS_POINTCLOUD_CONVERT else "MESH")
+    assert obj.name in summary["objects"]["collection"].objects
+    pos = _cloud_positions(obj)
+    assert len(pos) == out["points"] and out["points"] > 1000
+    # Accuracy: each point is a voxel's mean of points on the set (flat within a voxel except
+    # at edges and corners).
+    acc = surface_distance(pos)
+    assert np.median(acc) < 1e-3 and np.percentile(acc, 99) < VOXEL
+    # Completeness: what the fused frames saw is covered within one voxel.
+    seen = np.concatenate([truth.world_points(v) for v in (1, 3, 5, 7)])
+    near, _ = cKDTree(pos).query(seen)
+    assert np.mean(near < VOXEL) > 0.98
+    # Colours are the set's (away from the checker's edges).
+    fused = out["fused"]
+    inner = np.all(np.abs(np.asarray(fused.positions[out["kept"]]) * 2.0 % 1.0 - 0.5) < 0.4, 1)
+    want = colour(fused.positions[out["kept"]][inner])
+    assert np.mean(np.all(fused.srgb[out["kept"]][inner] == want, 1)) > 0.97
+    # The PLY has every point.
+    header = ply.read_bytes()[:400].split(b"end_header")[0].decode()
+    assert f"element vertex {out['points']}" in header
+
+
+def test_agreement_filter_drops_a_moving_box(bpy_fresh, tmp_path):
+    truth = Truth(n=8, mover=MOVER)
+    scene, summary = _shot(tmp_path, truth)
+    out = shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=VOXEL)
+    fused = out["fused"]
+    off_set = surface_distance(fused.positions) > 2 * VOXEL  # on the mover, not the static set
+    assert off_set.sum() > 500  # the mover left plenty of voxels behind it...
+    # ...and they are dropped, but for the few no other frame looked at (nothing contradicts them).
+    assert np.mean(out["kept"][off_set]) < 0.02
+    # The static set stays: nearly every voxel on it is kept.
+    assert np.mean(out["kept"][~off_set]) > 0.9
+
+
+def test_colour_is_weighted_by_confidence():
+    f = fuse.VoxelFusion(0.1)
+    pts = np.array([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05]])
+    f.add(pts, np.uint8([[200, 0, 0], [200, 0, 0]]), np.array([0.1, 1.0]))
+    f.add(pts, np.uint8([[0, 0, 200], [0, 0, 200]]), np.array([1.0, 0.1]))
+    got = f.result().srgb
+    # Weights 1/confidence: 10 : 1 towards the more reliable frame.
+    np.testing.assert_array_equal(got[0], np.rint([2000 / 11, 0, 200 / 11]))
+    np.testing.assert_array_equal(got[1], np.rint([200 / 11, 0, 2000 / 11]))
+
+
+@pytest.mark.parametrize("case,needle", [("every", "must be 1 or more"),
+                                         ("voxel", "must be more than 0 m"),
+                                         ("ply", "does not exist"),
+                                         ("objects", "objects are not in this file")])
+def test_fuse_refuses_bad_input_with_nothing_made(bpy_fresh, tmp_path, case, needle):
+    truth = Truth(n=3)
+    scene, summary = _shot(tmp_path, truth)
+    kwargs = {"every": {"every": 0}, "voxel": {"voxel": 0.0},
+              "ply": {"ply_path": tmp_path / "no" / "x.ply"}, "objects": {}}[case]
+    if case == "objects":
+        bpy.ops.wm.read_homefile(use_empty=True)
+        scene = bpy.context.scene
+    before = _scene_counts()
+    with pytest.raises(AddonError) as err:
+        shot_cloud.fuse_shot(summary["meta"], scene, **kwargs)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+    assert _scene_counts() == before
+
+
+def test_operator_fuses_the_active_shot(bpy_fresh, tmp_path):
+    from unik3d_blender.video import ui
+    truth = Truth(n=4)
+    scene, summary = _shot(tmp_path, truth)
+    ui.register()
+    try:
+        assert bpy.ops.unik3d.fuse_shot.poll()
+        assert bpy.ops.unik3d.fuse_shot(every=2, voxel=VOXEL,
+                                        ply_path=str(tmp_path / "op.ply")) == {"FINISHED"}
+        fused = [o for o in summary["objects"]["collection"].objects if o.get("unik3d_fused_voxel")]
+        assert len(fused) == 1 and fused[0]["unik3d_fused_frames"] == 2
+        assert (tmp_path / "op.ply").stat().st_size > 1000
+        with pytest.raises(RuntimeError, match="not a UniK3D shot"):
+            bpy.ops.unik3d.fuse_shot(shot="Nope")
+    finally:
+        ui.unregister()
+
+
+_BLENDER42_FUSE = r'''
+import os, sys
+sys.path.insert(0, os.environ["UNIK3D_ROOT"])
+import numpy as np, bpy
+from mathutils import Matrix
+from tests.shot_truth import Truth, surface_distance, truth_runner
+from unik3d_blender import video as uv
+from unik3d_blender.video import shot_cloud
+tmp = sys.argv[1]
+os.makedirs(tmp + "/seq", exist_ok=True)
+truth = Truth(n=3)
+for k in range(1, 4):  # this venv has no PIL or PyAV: Blender writes the plate
+    im = bpy.data.images.new(f"i{k}", 64, 48)
+    im.pixels.foreach_set(np.full(64 * 48 * 4, 0.5, np.float32))
+    im.filepath_raw = f"{tmp}/seq/p_{k:04d}.png"
+    im.file_format = "PNG"; im.save()
+bpy.ops.wm.read_homefile(use_empty=True)
+scene = bpy.context.scene
+strip = scene.sequence_editor_create().sequences.new_image("seq", f"{tmp}/seq/p_0001.png", 1, frame_start=1)
+for k in (2, 3):
+    strip.elements.append(f"p_{k:04d}.png")
+cam = bpy.data.objects.new("Tracked", bpy.data.cameras.new("Tracked"))
+scene.collection.objects.link(cam)
+for v in (1, 2, 3):
+    cam.matrix_world = Matrix(truth.camera_matrix(v).tolist())
+    cam.keyframe_insert("location", frame=v); cam.keyframe_insert("rotation_euler", frame=v)
+res = uv.reconstruct_strip(strip, scene, runner=truth_runner(truth), cache_dir=tmp + "/c",
+                           along_camera="Tracked")
+out = shot_cloud.fuse_shot(res["meta"], scene, every=1, voxel=0.05, ply_path=tmp + "/f.ply")
+obj = out["object"]
+assert obj.type == "MESH" and "UniK3D Points" in obj.modifiers, obj.type
+n = len(obj.data.vertices)
+pos = np.zeros(n * 3); obj.data.vertices.foreach_get("co", pos)
+assert n == out["points"] and np.median(surface_distance(pos.reshape(-1, 3))) < 1e-3
+print("OK", bpy.app.version_string, n)
+'''
+
+
+def test_blender_42_fused_cloud_is_a_mesh_with_mesh_to_points(tmp_path):
+    import os
+    import subprocess
+    from tests.test_video_blender import ROOT
+    py42 = ROOT / ".venv42" / "bin" / "python"
+    if not py42.exists():
+        pytest.skip("no .venv42 (run scripts/setup42.sh)")
+    script = tmp_path / "fuse42.py"
+    script.write_text(_BLENDER42_FUSE)
+    res = subprocess.run([str(py42), str(script), str(tmp_path / "w")], capture_output=True,
+                         text=True, timeout=300, env=dict(os.environ, UNIK3D_ROOT=str(ROOT)))
+    assert res.returncode == 0 and "OK 4.2" in res.stdout, res.stdout[-2000:] + res.stderr[-2000:]

@@ -1,0 +1,198 @@
+"""One world-space cloud from many frames of a shot: a voxel grid with an agreement filter.
+Pure numpy (no bpy).
+
+Accumulation (`VoxelFusion.add`, one frame at a time): every point falls in a voxel of metric
+size; per voxel the grid keeps only sums — weight, weighted position, weighted sRGB colour, the
+number of frames that put a point there — so memory grows with the part of the set that was seen,
+not with the number of frames. A point's weight is 1 / confidence (UniK3D's confidence is an
+uncertainty, larger = less reliable; floored at the network's smallest value, e^−8, so an exact
+prediction without one counts fully but finitely).
+
+Agreement (`VoxelFusion.vote`, a second pass over the same frames): each voxel's fused point is
+projected into every fused frame that looks at it; the frame's own predicted distance along that
+ray either agrees with the point's distance (within a relative tolerance or one voxel), lies
+beyond it (the frame sees through this place: it was empty then — a moving thing, or a wrong
+prediction), or in front of it (occluded: no vote). A voxel is kept when more frames agree on it
+than see through it, so a person walking across a static set leaves no trail, while a place seen
+by one frame alone (nothing contradicts it) stays.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import AddonError
+from .solve_scale import sample_distance
+
+CONFIDENCE_FLOOR = float(np.exp(-8.0))  # the network clamps its log confidence at −8
+_BITS = 21                               # voxel index range per axis: ±2^20 voxels
+_HALF = 1 << (_BITS - 1)
+CV_TO_LOCAL = np.array([1.0, -1.0, -1.0])
+
+
+def weights_from_confidence(confidence: np.ndarray | None, n: int) -> np.ndarray:
+    if confidence is None:
+        return np.ones(n)
+    c = np.asarray(confidence, np.float64)
+    w = 1.0 / np.maximum(c, CONFIDENCE_FLOOR)
+    w[~np.isfinite(c)] = 1.0  # no confidence stored for this frame: every point counts the same
+    return w
+
+
+def fit_pinhole_grid(local: np.ndarray, rows: np.ndarray, cols: np.ndarray
+                     ) -> tuple[np.ndarray, float] | None:
+    """(fx, fy, cx, cy) and the rms residual in pixels of a pinhole through a frame's grid of
+    camera-local (Blender axes) points; None when too few points look forward."""
+    gh, gw = len(rows), len(cols)
+    p = np.asarray(local, np.float64).reshape(gh, gw, 3) * CV_TO_LOCAL
+    r, c = np.meshgrid(rows + 0.5, cols + 0.5, indexing="ij")
+    ok = p[..., 2] > 1e-9
+    if ok.sum() < 6:
+        return None
+    a, b = p[..., 0][ok] / p[..., 2][ok], p[..., 1][ok] / p[..., 2][ok]
+    sx = np.polyfit(a, c[ok], 1)
+    sy = np.polyfit(b, r[ok], 1)
+    res = np.sqrt(np.mean((np.polyval(sx, a) - c[ok]) ** 2 + (np.polyval(sy, b) - r[ok]) ** 2))
+    return np.array([sx[0], sy[0], sx[1], sy[1]]), float(res)
+
+
+def _pack(index: np.ndarray) -> np.ndarray:
+    if index.size and (index.min() < -_HALF or index.max() >= _HALF):
+        raise AddonError("fuse: the shot spans more than 2^21 voxels along an axis; use a larger "
+                         "voxel size")
+    u = (index + _HALF).astype(np.int64)
+    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+@dataclass
+class Fused:
+    positions: np.ndarray   # (V, 3) float32, world
+    srgb: np.ndarray        # (V, 3) uint8
+    confidence: np.ndarray  # (V,) float32: weighted mean confidence (n / Σ 1/c)
+    views: np.ndarray       # (V,) frames that put a point in the voxel
+    agree: np.ndarray       # (V,) frames whose prediction agrees with the point
+    disagree: np.ndarray    # (V,) frames that see through it
+
+    @property
+    def kept(self) -> np.ndarray:
+        return self.agree > self.disagree
+
+
+class VoxelFusion:
+    """Accumulates frames into voxels of `voxel` metres; see the module docstring."""
+
+    def __init__(self, voxel: float, tolerance: float = 0.03):
+        if not voxel > 0:
+            raise AddonError(f"fuse: voxel size {voxel} must be more than 0 m")
+        self.voxel = float(voxel)
+        self.tolerance = float(tolerance)
+        # Sums in float32 (enough for millimetres over thousands of frames) and counts in int32:
+        # 44 bytes a voxel.
+        self.keys = np.zeros(0, np.int64)
+        self.w = np.zeros(0, np.float32)
+        self.wp = np.zeros((0, 3), np.float32)
+        self.wc = np.zeros((0, 3), np.float32)
+        self.n = np.zeros(0, np.float32)       # points (for the mean confidence)
+        self.views = np.zeros(0, np.int32)
+        self.agree = np.zeros(0, np.int32)
+        self.disagree = np.zeros(0, np.int32)
+        self.frames = 0
+
+    @property
+    def size(self) -> int:
+        return len(self.keys)
+
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.keys, self.w, self.wp, self.wc, self.n, self.views,
+                                      self.agree, self.disagree))
+
+    def add(self, world: np.ndarray, srgb: np.ndarray | None = None,
+            confidence: np.ndarray | None = None, valid: np.ndarray | None = None) -> None:
+        world = np.asarray(world, np.float64)
+        ok = np.isfinite(world).all(axis=1)
+        if valid is not None:
+            ok &= valid
+        world = world[ok]
+        if srgb is None:
+            col = np.full((len(world), 3), 128.0)
+        else:
+            col = np.asarray(srgb, np.float64)[ok]
+        w = weights_from_confidence(None if confidence is None else np.asarray(confidence)[ok],
+                                    len(world))
+        keys = _pack(np.floor(world / self.voxel).astype(np.int64))
+        uniq, inv = np.unique(keys, return_inverse=True)
+        m = len(uniq)
+
+        def per_voxel(values):
+            if values.ndim == 1:
+                return np.bincount(inv, values, m)
+            return np.stack([np.bincount(inv, values[:, k], m) for k in range(values.shape[1])], 1)
+
+        frame = (uniq, per_voxel(w), per_voxel(world * w[:, None]), per_voxel(col * w[:, None]),
+                 np.bincount(inv, minlength=m).astype(np.float64))
+        self._merge(*frame)
+        self.frames += 1
+
+    def _merge(self, keys, w, wp, wc, n) -> None:
+        # Both key arrays are sorted and unique: voxels already there are added to in place,
+        # new ones inserted at their sorted places (no re-sort of the whole grid).
+        at = np.searchsorted(self.keys, keys)
+        known = at < len(self.keys)
+        known[known] = self.keys[at[known]] == keys[known]
+        hit, fresh = at[known], ~known
+        self.w[hit] += w[known]
+        self.wp[hit] += wp[known]
+        self.wc[hit] += wc[known]
+        self.n[hit] += n[known]
+        self.views[hit] += 1
+        if fresh.any():
+            where = at[fresh]
+            self.keys = np.insert(self.keys, where, keys[fresh])
+            self.w = np.insert(self.w, where, w[fresh])
+            self.wp = np.insert(self.wp, where, wp[fresh], axis=0)
+            self.wc = np.insert(self.wc, where, wc[fresh], axis=0)
+            self.n = np.insert(self.n, where, n[fresh])
+            self.views = np.insert(self.views, where, 1)
+
+    def points(self) -> np.ndarray:
+        return self.wp.astype(np.float64) / self.w[:, None]
+
+    def vote(self, cam_to_world: np.ndarray, local: np.ndarray, rows: np.ndarray,
+             cols: np.ndarray, valid: np.ndarray | None = None) -> bool:
+        """One frame's votes: `local` its grid of camera-local points (Blender camera axes),
+        `cam_to_world` its rigid pose. False when the frame is not a pinhole (no votes)."""
+        if len(self.agree) != len(self.keys):  # votes start after the last frame is added
+            self.agree = np.zeros(len(self.keys), np.int32)
+            self.disagree = np.zeros(len(self.keys), np.int32)
+        local = np.asarray(local, np.float64)
+        fit = fit_pinhole_grid(local, rows, cols)
+        if fit is None or fit[1] > 0.5:
+            return False
+        fx, fy, cx, cy = fit[0]
+        dist = np.linalg.norm(local, axis=1)
+        bad = ~np.isfinite(dist) | (dist <= 0)
+        if valid is not None:
+            bad |= ~valid
+        dist[bad] = np.nan
+        dist = dist.reshape(len(rows), len(cols))
+        m = np.asarray(cam_to_world, np.float64)
+        rel = (self.points() - m[:3, 3]) @ m[:3, :3]  # camera-local, Blender axes
+        cv = rel * CV_TO_LOCAL
+        ahead = cv[:, 2] > 1e-6
+        z = np.where(ahead, cv[:, 2], 1.0)
+        x = fx * cv[:, 0] / z + cx
+        y = fy * cv[:, 1] / z + cy
+        seen = sample_distance(dist, rows, cols, x, y)
+        here = np.linalg.norm(rel, axis=1)
+        slack = np.maximum(self.tolerance * here, self.voxel)
+        looked = ahead & np.isfinite(seen)
+        self.agree += (looked & (np.abs(seen - here) <= slack)).astype(np.int32)
+        self.disagree += (looked & (seen > here + slack)).astype(np.int32)
+        return True
+
+    def result(self) -> Fused:
+        pos = self.points().astype(np.float32)
+        srgb = np.clip(np.rint(self.wc.astype(np.float64) / self.w[:, None]), 0, 255).astype(np.uint8)
+        conf = (self.n / self.w).astype(np.float32)
+        return Fused(pos, srgb, conf, self.views.copy(), self.agree.copy(), self.disagree.copy())

@@ -1,0 +1,63 @@
+"""Operator `unik3d.fuse_shot` (Fuse Shot to One Cloud): a thin layer over
+`shot_cloud.fuse_shot`; registered with the video UI (`ui.CLASSES`)."""
+
+from pathlib import Path
+
+import bpy
+from bpy.props import FloatProperty, IntProperty, StringProperty
+from bpy.types import Operator
+
+from ..errors import AddonError
+from . import shot_cloud
+
+
+def _shot_collection(context, name: str):
+    if name:
+        return bpy.data.collections.get(name)
+    obj = context.active_object
+    for coll in (obj.users_collection if obj is not None else ()):
+        if coll.get("unik3d_video_cache"):
+            return coll
+    return next((c for c in bpy.data.collections if c.get("unik3d_video_cache")), None)
+
+
+class UNIK3D_OT_fuse_shot(Operator):
+    """Fuse every n-th frame of a reconstructed shot into one world-space point cloud (voxels of
+    a metric size; places the frames disagree on, such as moving things, are dropped)"""
+    bl_idname = "unik3d.fuse_shot"
+    bl_label = "Fuse Shot to One Cloud"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    shot: StringProperty(name="Shot", default="",
+                         description="Shot collection (empty: the active object's shot)")
+    every: IntProperty(name="Every", default=shot_cloud.DEFAULT_EVERY, min=1, max=1000,
+                       description="Fuse every n-th reconstructed frame")
+    voxel: FloatProperty(name="Voxel Size", default=shot_cloud.DEFAULT_VOXEL, min=0.001,
+                         max=10.0, unit='LENGTH', description="Size of a fused point's cell")
+    ply_path: StringProperty(name="PLY", subtype='FILE_PATH', default="",
+                             description="Also write the cloud here (empty: no file)")
+
+    @classmethod
+    def poll(cls, context):
+        return any(c.get("unik3d_video_cache") for c in bpy.data.collections)
+
+    def execute(self, context):
+        coll = _shot_collection(context, self.shot)
+        if coll is None or not coll.get("unik3d_video_cache"):
+            self.report({'ERROR'}, f"{self.shot or 'active object'}: not a UniK3D shot")
+            return {'CANCELLED'}
+        meta = Path(coll["unik3d_video_cache"]).with_suffix(".json")
+        ply = bpy.path.abspath(self.ply_path) if self.ply_path else None
+        try:
+            out = shot_cloud.fuse_shot(meta, context.scene, every=self.every, voxel=self.voxel,
+                                       ply_path=ply)
+        except AddonError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"UniK3D: {out['points']} points from {out['frames']} frames "
+                              f"({out['dropped']} voxels dropped as inconsistent)"
+                              + (f"; {out['ply']}" if out["ply"] else ""))
+        return {'FINISHED'}
+
+
+CLASSES = (UNIK3D_OT_fuse_shot,)
