@@ -130,15 +130,16 @@ class Truth:
         return np.concatenate(out)
 
 
-def truth_runner(truth: Truth, scale: float = 1.0, emit_confidence: bool = False):
+def truth_runner(truth: Truth, scale=1.0, emit_confidence: bool = False):
     """A `runner(request, on_event)` writing the exact prediction of every requested frame (times
-    `scale`, to play a network that is wrong by a constant factor)."""
+    `scale`, or `scale(frame)`: a network wrong by a constant or a per-frame factor)."""
 
     def runner(request: dict, on_event) -> dict:
         os.makedirs(request["out_dir"], exist_ok=True)
         for i, v in enumerate(request["frames"]):
             pred = truth.prediction(int(v))
-            arrays = {"points": pred["points"] * np.float32(scale), "rays": pred["rays"],
+            k = scale(int(v)) if callable(scale) else scale
+            arrays = {"points": pred["points"] * np.float32(k), "rays": pred["rays"],
                       "image": pred["image"], "frame": np.int64(v)}
             if emit_confidence:
                 arrays["confidence"] = pred["confidence"]

@@ -2,7 +2,7 @@
 
     python -m unik3d_blender VIDEO --frames A-B [--step S] [--lock-lens] [--lens-frames A-B]
         [--weights W] [--resolution-level L] [--python P] [--cache DIR]
-        [--open TRACKED.blend --along-camera NAME] -o SHOT.blend
+        [--open TRACKED.blend --along-camera NAME] [--stabilise off|scale] -o SHOT.blend
     python -m unik3d_blender --combine CACHE_DIR -o SHOT.blend
 
 Frame N is the N-th frame of the video (1-based, as Blender numbers a strip placed at frame 1)
@@ -90,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                "tracked camera) instead of an empty file")
     p.add_argument("--along-camera", metavar="NAME",
                    help="follow this animated camera (in --open's file): geometry in world space")
+    p.add_argument("--stabilise", default="off", choices=("off", "scale"),
+                   help="scale: align each frame's distance scale to its neighbours")
     p.add_argument("-o", "--output", required=True, help="the .blend to write")
     return p
 
@@ -214,7 +216,7 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
             blend_dir=None, on_progress=_progress(start), resolution_level=args.resolution_level,
             lock_lens=args.lock_lens, lens_samples=args.lens_samples, outputs=outputs,
             max_vertices=args.max_vertices or DEFAULT_MAX_VERTICES, along_camera=args.along_camera,
-            job_out=(holder := {}))
+            stabilise=args.stabilise, job_out=(holder := {}))
     except (KeyboardInterrupt, Cancelled):
         interrupted = True
         summary = holder["job"].summary() if holder.get("job") else None

@@ -19,6 +19,7 @@ from . import along as _along
 from . import shot as _shot
 from . import strip as _strip
 from .grid import DEFAULT_MAX_VERTICES
+from .shot_stabilise import check_mode as check_stabilise
 
 __all__ = ["reconstruct_strip", "reconstruct_video", "default_cache_dir", "make_strip_job"]
 
@@ -47,11 +48,13 @@ def make_strip_job(strip=None, scene=None, *, frame_start: int | None = None,
                    outputs: tuple[str, ...] = ("mesh", "points", "camera"), lock_lens: bool = False,
                    lens_samples: int = 5, cache_dir: str | os.PathLike | None = None,
                    max_vertices: int = DEFAULT_MAX_VERTICES, keep_npz: bool = False,
-                   model_key: str = "default", along_camera: str | None = None) -> _shot.ShotJob:
+                   model_key: str = "default", along_camera: str | None = None,
+                   stabilise: str = "off") -> _shot.ShotJob:
     """The ShotJob for a strip (default: the scene's active strip), checked; nothing built yet.
     `along_camera`: name of an animated camera the shot follows into world space (along.py)."""
     scene = scene or bpy.context.scene
     camera = _along.check_camera(scene, along_camera)
+    check_stabilise(stabilise)
     if strip is None:
         source = _strip.active_source(scene)
     else:
@@ -62,7 +65,7 @@ def make_strip_job(strip=None, scene=None, *, frame_start: int | None = None,
                          resolution_level=resolution_level, lock_lens=lock_lens,
                          lens_samples=lens_samples, max_vertices=max_vertices, outputs=outputs,
                          keep_npz=keep_npz, model_key=model_key, scene=scene,
-                         blend_dir=_blend_dir(), along_camera=camera)
+                         blend_dir=_blend_dir(), along_camera=camera, stabilise=stabilise)
 
 
 def _default_runner(python, weights, device, allow_network) -> _shot.Runner:
@@ -102,6 +105,7 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
     if not os.path.isfile(path):
         raise AddonError(f"{path}: video file not found")
     camera = _along.check_camera(scene or bpy.context.scene, along_camera)
+    check_stabilise(options.get("stabilise", "off"))
     if n_frames is None:
         n_frames = _movie_frames(path)
     # No frame rate here: the worker's reply carries the one PyAV reads.

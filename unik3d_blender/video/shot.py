@@ -118,6 +118,7 @@ class ShotJob:
     scene: object = None
     blend_dir: str | None = None
     along_camera: object = None    # an animated camera the rig follows (checked by along.py)
+    stabilise: str = "off"         # "off" | "scale" (shot_stabilise.py)
     # -- state --
     meta: dict = field(default_factory=dict)
     objects: dict | None = None
@@ -149,7 +150,9 @@ class ShotJob:
                 "video_frames": self.video_frames, "timeline": self.timeline, "step": self.step,
                 "resolution_level": self.resolution_level, "lock_lens": self.lock_lens,
                 "lens_frames": self.lens_frames, "max_vertices": self.max_vertices,
-                "model": self.model_key}
+                "model": self.model_key,
+                # Only when on, so that caches made before the option still resume.
+                **({"stabilise": self.stabilise} if self.stabilise != "off" else {})}
 
     @property
     def total(self) -> int:
@@ -325,7 +328,21 @@ class ShotJob:
         if reply and self.meta.get("records"):
             self._write_meta()
         self.close()
+        self._stabilise()
         return self.summary()
+
+    def _stabilise(self) -> None:
+        """Once the shot is complete (and only once), scale its frames in place."""
+        if self.stabilise == "off" or self.done < self.total or self.meta.get("stabilise"):
+            return
+        from .shot_stabilise import stabilise_cache
+        factors = stabilise_cache(self.pc2_path, self.grid, self.meta["records"],
+                                  (self.objects or {}).get("rig"), self.scene)
+        self.meta["stabilise"] = {"mode": self.stabilise, "scales": factors}
+        self._write_meta()
+        if self.objects:
+            self.objects["collection"]["unik3d_scale_factors"] = factors
+            self.objects["mesh"].update_tag()
 
     def close(self) -> None:
         if self.writer is not None:
@@ -353,6 +370,8 @@ class ShotJob:
                "meta": str(self.meta_path), "objects": self.objects or {}}
         if self.meta.get("lens"):
             out["lens"] = self.meta["lens"]
+        if self.meta.get("stabilise"):
+            out["scales"] = list(self.meta["stabilise"]["scales"])
         if not self.lock_lens:
             fovs = [r["lens"]["hfov_deg"] for r in self.meta.get("records", []) if r.get("lens")]
             if fovs:

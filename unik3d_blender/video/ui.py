@@ -72,6 +72,11 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         name="Along Camera", default="",
         description="An animated (tracked) camera the shot follows, so each frame's geometry lands "
                     "in world space; empty: a static rig")
+    stabilise: EnumProperty(name="Stabilise", default="off", items=[
+        ("off", "Off", "Each frame's distances as predicted"),
+        ("scale", "Scale", "Align each frame's distance scale to its neighbours (steadier set; "
+                           "the factors are stored on the shot)"),
+    ])
     run_modal: BoolProperty(default=False, options={'HIDDEN', 'SKIP_SAVE'})
 
     @classmethod
@@ -105,6 +110,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         sub.prop(self, "lens_samples")
         layout.prop(self, "cache_dir")
         layout.prop_search(self, "along_camera", context.scene, "objects")
+        layout.prop(self, "stabilise")
 
     def _job(self, context):
         from . import _model_key, make_strip_job
@@ -121,7 +127,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
                              lens_samples=self.lens_samples, cache_dir=self.cache_dir or None,
                              max_vertices=int(self.density),
                              model_key=_model_key(settings["weights"]),
-                             along_camera=self.along_camera or None)
+                             along_camera=self.along_camera or None, stabilise=self.stabilise)
         return job, settings
 
     def invoke(self, context, event):

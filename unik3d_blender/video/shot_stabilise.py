@@ -1,0 +1,67 @@
+"""`stabilise = scale` for a shot: once every frame is in the cache, each frame's positions are
+scaled in place by its factor (`stabilise`), and the factors are stored on the shot (the cache
+JSON's "stabilise" entry and the collection's `unik3d_scale_factors`).
+
+It runs on the finished cache, not while frames stream in, so a cancelled run leaves raw frames
+that a resumed run completes and then stabilises as a whole, and a finished shot is never scaled
+twice (the JSON records that it was). With the shot along a tracked camera, the camera's motion is
+read from the rig as Blender evaluates it at each frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+import bpy
+
+from ..errors import AddonError
+from . import attrs, pc2, stabilise
+from .grid import Grid
+
+
+def check_mode(mode: str) -> str:
+    if mode not in stabilise.MODES:
+        raise AddonError(f"stabilise {mode!r}: choose one of {', '.join(stabilise.MODES)}")
+    return mode
+
+
+def _poses(rig, scene, timeline: list[int]) -> list[np.ndarray]:
+    current = scene.frame_current
+    out = []
+    try:
+        for t in timeline:
+            scene.frame_set(int(t))
+            m = np.array(rig.evaluated_get(bpy.context.evaluated_depsgraph_get()).matrix_world,
+                         np.float64)
+            m[:3, :3] /= np.linalg.norm(m[:3, :3], axis=0)
+            out.append(m)
+    finally:
+        scene.frame_set(current)
+    return out
+
+
+def stabilise_cache(pc2_path, grid: Grid, records: list[dict], rig=None, scene=None) -> list[float]:
+    """Scale every sample of the PC2 at `pc2_path` in place; returns the per-frame factors."""
+    head = pc2.read_header(pc2_path)
+    shape = (head["samples"], head["points"], 3)
+    data = np.memmap(pc2_path, dtype="<f4", mode="r+", offset=pc2.HEADER_SIZE, shape=shape)
+    extra = attrs.read(attrs.path_for(pc2_path), grid.n_vertices)
+
+    def conf(i):
+        if extra is None or i >= len(extra):
+            return None
+        return extra[i]["confidence"].astype(np.float32)
+
+    poses = None
+    if rig is not None and rig.get("unik3d_along_camera"):
+        poses = _poses(rig, scene or bpy.context.scene, [r["t"] for r in records[: shape[0]]])
+    factors = [1.0]
+    for k in range(1, shape[0]):
+        ratio = stabilise.pair_ratio(data[k - 1], data[k], grid.rows, grid.cols, conf(k - 1),
+                                     conf(k), None if poses is None else poses[k - 1],
+                                     None if poses is None else poses[k])
+        factor = stabilise.frame_factor(ratio)
+        data[k] *= np.float32(factor)  # the next frame aligns to this one as it now is
+        factors.append(factor)
+    data.flush()
+    del data
+    return factors
