@@ -3,7 +3,7 @@
     python bench/bench_shot_cloud.py                  # 300 frames at 160x120, voxel 5 cm
     python bench/bench_shot_cloud.py --frames 300 --size 320x240 --voxel 0.02
 
-The clip is the analytic set of tests/shot_truth.py seen along a slowly moving camera with exact
+The clip is the analytic set of synth/moving_set.py seen along a slowly moving camera with exact
 predictions, written through the add-on's real path (worker npz → PC2 cache + colours/confidence
 → objects along a keyed camera); then `shot_cloud.fuse_shot` fuses every 4th, 2nd and every
 frame of it. Printed:
@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 def _shot(tmp: Path, truth, frames: int):
     import bpy
     from mathutils import Matrix
-    from tests.shot_truth import truth_runner
+    from synth.moving_set import truth_runner
     from tests.test_video import make_clip
     from unik3d_blender import video as uvideo
 
@@ -62,7 +62,7 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     from scipy.spatial import cKDTree
 
-    from tests.shot_truth import Truth, surface_distance
+    from synth.moving_set import Truth, surface_distance
     from unik3d_blender.video import shot_cloud
 
     n = args.frames

@@ -2,7 +2,7 @@
 
 The tracked camera is keyed on the timeline with the true pose of the video frame the strip shows
 there (as a camera imported from a tracker would be); the shot's predictions are the exact
-distances of the analytic set (tests/shot_truth). Every frame's geometry must then lie on the set
+distances of the analytic set (synth/moving_set.py). Every frame's geometry must then lie on the set
 itself, and only at the right frame.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ bpy = pytest.importorskip("bpy")
 
 from mathutils import Matrix  # noqa: E402
 
-from tests.shot_truth import Truth, truth_runner  # noqa: E402
+from synth.moving_set import Truth, truth_runner  # noqa: E402
 from tests.test_video import make_clip  # noqa: E402
 from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402

@@ -1,6 +1,6 @@
 """One cloud for the shot: every N-th frame fused in world space along a tracked camera.
 
-The shot is the analytic set (tests/shot_truth) seen along a keyed camera, with exact predictions:
+The shot is the analytic set (synth/moving_set.py) seen along a keyed camera, with exact predictions:
 the fused cloud must lie on the set (accuracy), cover what the fused frames saw (completeness),
 carry the set's colours, drop a box that moves through the set (agreement filter), and weigh
 colours by confidence (larger = less reliable).
@@ -14,7 +14,7 @@ pytest.importorskip("av")
 bpy = pytest.importorskip("bpy")
 cKDTree = pytest.importorskip("scipy.spatial").cKDTree
 
-from tests.shot_truth import Truth, colour, surface_distance, truth_runner  # noqa: E402
+from synth.moving_set import Truth, colour, surface_distance, truth_runner  # noqa: E402
 from tests.test_shot_along import START, keyed_camera  # noqa: E402
 from tests.test_video import make_clip  # noqa: E402
 from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
@@ -142,7 +142,7 @@ import os, sys
 sys.path.insert(0, os.environ["UNIK3D_ROOT"])
 import numpy as np, bpy
 from mathutils import Matrix
-from tests.shot_truth import Truth, surface_distance, truth_runner
+from synth.moving_set import Truth, surface_distance, truth_runner
 from unik3d_blender import video as uv
 from unik3d_blender.video import shot_cloud
 tmp = sys.argv[1]

@@ -1,7 +1,7 @@
 """Scale Solve to Metres on a clip solved by Blender's own camera solver.
 
 The reconstruction's cameras and the tracks' bundles cannot be written from Python, so the clip is
-solved for real: markers are the exact projections of points on an analytic set (tests/shot_truth)
+solved for real: markers are the exact projections of points on an analytic set (synth/moving_set.py)
 seen by a known moving camera, and Blender's solver (libmv) recovers that path up to a scale of its
 choosing; the camera that follows the solve is then scaled by 0.37 as a user might have done. The
 ground-truth factor is what maps the solved camera path onto the true one; the shot's predictions
@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("av")
 bpy = pytest.importorskip("bpy")
 
-from tests.shot_truth import Truth, truth_runner  # noqa: E402
+from synth.moving_set import Truth, truth_runner  # noqa: E402
 from tests.test_video import make_clip  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402

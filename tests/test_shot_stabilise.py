@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("av")
 bpy = pytest.importorskip("bpy")
 
-from tests.shot_truth import Truth, truth_runner  # noqa: E402
+from synth.moving_set import Truth, truth_runner  # noqa: E402
 from tests.test_shot_along import START, keyed_camera, world_vertices  # noqa: E402
 from tests.test_video import make_clip  # noqa: E402
 from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
@@ -61,16 +61,17 @@ def _run(tmp_path, along: bool, mode: str, runner=None, name="c"):
 @pytest.mark.parametrize("along", [True, False], ids=["known-motion", "same-pixels"])
 def test_stabilise_scale_lowers_the_flicker_and_keeps_the_scale(bpy_fresh, tmp_path, along):
     truth, _, off = _run(tmp_path, along, "off", name="off")
-    flicker_off = np.std(scale_errors(truth, off["cache"]))
+    err_off = scale_errors(truth, off["cache"])
+    flicker_off = np.std(err_off)
     truth, scene, on = _run(tmp_path, along, "scale", name="on")
     err = scale_errors(truth, on["cache"])
     flicker_on = np.std(err)
     assert flicker_off > 0.03
-    assert flicker_on < 0.6 * flicker_off, (flicker_on, flicker_off)
-    assert abs(np.mean(err)) < 0.04  # the average (metric) scale stays
+    assert flicker_on < 0.4 * flicker_off, (flicker_on, flicker_off)
+    assert abs(np.mean(err) - np.mean(err_off)) < 0.005  # the average (metric) scale stays
     # The factors are on the shot: summary, cache JSON, collection.
     factors = on["scales"]
-    assert len(factors) == N and factors[0] == 1.0
+    assert len(factors) == N
     meta = json.loads(Path(on["meta"]).read_text())
     assert meta["stabilise"] == {"mode": "scale", "scales": factors}
     assert list(on["objects"]["collection"]["unik3d_scale_factors"]) == pytest.approx(factors)

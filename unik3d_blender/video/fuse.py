@@ -14,7 +14,8 @@ ray either agrees with the point's distance (within a relative tolerance or one 
 beyond it (the frame sees through this place: it was empty then — a moving thing, or a wrong
 prediction), or in front of it (occluded: no vote). A voxel is kept when more frames agree on it
 than see through it, so a person walking across a static set leaves no trail, while a place seen
-by one frame alone (nothing contradicts it) stays.
+by one frame alone (nothing contradicts it) stays, as does one no frame could vote on (rays too
+far from a pinhole to project into).
 """
 from __future__ import annotations
 
@@ -57,6 +58,16 @@ def fit_pinhole_grid(local: np.ndarray, rows: np.ndarray, cols: np.ndarray
     return np.array([sx[0], sy[0], sx[1], sy[1]]), float(res)
 
 
+def projection(local: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
+    """(fx, fy, cx, cy) to project into a frame, or None when its rays are too far from a
+    pinhole to project reliably (rms residual over 1 % of the picture's larger side, at least
+    half a pixel: a frame's lens is fitted as a pinhole anyway, see camera_fit.fit_pinhole)."""
+    fit = fit_pinhole_grid(local, rows, cols)
+    if fit is None or fit[1] > max(0.5, 0.01 * (max(rows[-1], cols[-1]) + 1)):
+        return None
+    return fit[0]
+
+
 def _pack(index: np.ndarray) -> np.ndarray:
     if index.size and (index.min() < -_HALF or index.max() >= _HALF):
         raise AddonError("fuse: the shot spans more than 2^21 voxels along an axis; use a larger "
@@ -76,7 +87,8 @@ class Fused:
 
     @property
     def kept(self) -> np.ndarray:
-        return self.agree > self.disagree
+        # More frames agree than see through it, or no frame could vote on it at all.
+        return (self.agree > self.disagree) | ((self.agree == 0) & (self.disagree == 0))
 
 
 class VoxelFusion:
@@ -166,10 +178,10 @@ class VoxelFusion:
             self.agree = np.zeros(len(self.keys), np.int32)
             self.disagree = np.zeros(len(self.keys), np.int32)
         local = np.asarray(local, np.float64)
-        fit = fit_pinhole_grid(local, rows, cols)
-        if fit is None or fit[1] > 0.5:
+        fit = projection(local, rows, cols)
+        if fit is None:
             return False
-        fx, fy, cx, cy = fit[0]
+        fx, fy, cx, cy = fit
         dist = np.linalg.norm(local, axis=1)
         bad = ~np.isfinite(dist) | (dist <= 0)
         if valid is not None:

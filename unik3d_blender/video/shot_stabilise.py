@@ -1,6 +1,7 @@
 """`stabilise = scale` for a shot: once every frame is in the cache, each frame's positions are
-scaled in place by its factor (`stabilise`), and the factors are stored on the shot (the cache
-JSON's "stabilise" entry and the collection's `unik3d_scale_factors`).
+scaled in place by its factor (`stabilise`; the ratios are measured on the raw frames first), and
+the factors are stored on the shot (the cache JSON's "stabilise" entry and the collection's
+`unik3d_scale_factors`).
 
 It runs on the finished cache, not while frames stream in, so a cancelled run leaves raw frames
 that a resumed run completes and then stabilises as a whole, and a finished shot is never scaled
@@ -54,14 +55,15 @@ def stabilise_cache(pc2_path, grid: Grid, records: list[dict], rig=None, scene=N
     poses = None
     if rig is not None and rig.get("unik3d_along_camera"):
         poses = _poses(rig, scene or bpy.context.scene, [r["t"] for r in records[: shape[0]]])
-    factors = [1.0]
-    for k in range(1, shape[0]):
-        ratio = stabilise.pair_ratio(data[k - 1], data[k], grid.rows, grid.cols, conf(k - 1),
-                                     conf(k), None if poses is None else poses[k - 1],
-                                     None if poses is None else poses[k])
-        factor = stabilise.frame_factor(ratio)
-        data[k] *= np.float32(factor)  # the next frame aligns to this one as it now is
-        factors.append(factor)
+    ratios = [None]
+    for k in range(1, shape[0]):  # two frames in memory at a time
+        ratios.append(stabilise.pair_ratio(data[k - 1], data[k], grid.rows, grid.cols,
+                                           conf(k - 1), conf(k),
+                                           None if poses is None else poses[k - 1],
+                                           None if poses is None else poses[k]))
+    factors = stabilise.factors(ratios)
+    for k, factor in enumerate(factors):
+        data[k] *= np.float32(factor)
     data.flush()
     del data
-    return factors
+    return [float(f) for f in factors]

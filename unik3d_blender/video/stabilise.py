@@ -1,32 +1,32 @@
 """Temporal scale stabilisation of a shot's per-frame geometry. Pure numpy (no bpy).
 
 A per-frame metric depth network gets each frame's overall scale a little wrong, independently
-frame to frame, which shows as the set breathing. Each frame's distances are aligned to the
-previous (already aligned) frame by one robust factor, measured on reliable pixels (confidence at
-or below the frame's median: UniK3D's confidence is an uncertainty, larger = less reliable):
+frame to frame, which shows as the set breathing. How each frame's scale relates to the
+previous frame's is measured by one robust ratio on reliable pixels (confidence at or below the
+frame's median: UniK3D's confidence is an uncertainty, larger = less reliable):
   - with a known camera motion (the shot follows a tracked camera), the previous frame's points
     are carried into the world, projected into this frame, and their distance from this camera
     compared with this frame's predicted distance there — the same world points, so the camera's
     own motion is not mistaken for a change of scale;
-  - without one, the same pixels are compared (right for the static, slowly moving parts of the
-    view that dominate a robust median).
-Only part of that ratio is applied (factor = ratio^BLEND): the aligned log scale is then an
-exponential moving average of the raw ones, so frame-to-frame noise shrinks while the shot's
-average scale (the network's metric estimate) is kept and cannot drift away as it would if every
-frame were glued fully to the one before.
+  - without one (or when this frame's rays are too far from a pinhole to project into), the same
+    pixels are compared (right for the static, slowly moving parts of the view that dominate a
+    robust median).
+Chained, the ratios give every frame's log scale relative to the first; each frame is then scaled
+to the centred moving average of its neighbours' (WINDOW frames): the frame-to-frame noise goes,
+the network's metric scale, averaged locally, stays. Nothing is anchored on one frame, and the
+chain's own measurement errors cannot drift the scale further than one window's average.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .fuse import CV_TO_LOCAL, fit_pinhole_grid
+from .fuse import CV_TO_LOCAL, projection
 from .solve_scale import sample_distance
 
 MODES = ("off", "scale")
-# Weight of the previous frame in the moving average of log scales: a window of ~1/(1 − 0.8) =
-# 5 frames, which cuts independent per-frame scale noise to ~√((1 − 0.8)/(1 + 0.8)) ≈ 1/3 and
-# lags a real, steady change of scale by ~4 frames (the camera's motion is not such a change).
-BLEND = 0.8
+# Frames in the centred moving average: independent per-frame scale noise shrinks by ~√9 = 3,
+# and a real change of the network's scale slower than ~a third of a second at 24 fps is kept.
+WINDOW = 9
 MAX_POINTS = 20_000  # matched points per frame pair: plenty for a median
 
 
@@ -54,17 +54,15 @@ def pair_ratio(prev_local: np.ndarray, local: np.ndarray, rows: np.ndarray, cols
     (Blender camera axes) of two frames; None when too few points match."""
     prev_local = np.asarray(prev_local, np.float64)
     local = np.asarray(local, np.float64)
-    if prev_pose is None or pose is None:
+    fit = None if prev_pose is None or pose is None else projection(local, rows, cols)
+    if fit is None:  # no camera motion known, or no pinhole to project with: the same pixels
         both = _reliable(prev_local, prev_conf) & _reliable(local, conf)
         idx = _thin(both)
         if len(idx) < 16:
             return None
         r = np.linalg.norm(prev_local[idx], axis=1) / np.linalg.norm(local[idx], axis=1)
         return float(np.median(r))
-    fit = fit_pinhole_grid(local, rows, cols)
-    if fit is None or fit[1] > 0.5:
-        return None
-    fx, fy, cx, cy = fit[0]
+    fx, fy, cx, cy = fit
     idx = _thin(_reliable(prev_local, prev_conf))
     if len(idx) < 16:
         return None
@@ -86,8 +84,13 @@ def pair_ratio(prev_local: np.ndarray, local: np.ndarray, rows: np.ndarray, cols
     return float(np.median(r))
 
 
-def frame_factor(ratio: float | None, blend: float = BLEND) -> float:
-    """The factor applied to a frame given its ratio to the previous aligned frame."""
-    if ratio is None or not np.isfinite(ratio) or ratio <= 0:
-        return 1.0
-    return float(np.exp(blend * np.log(ratio)))
+def factors(ratios: list, window: int = WINDOW) -> np.ndarray:
+    """Per-frame factors from the ratios between consecutive frames (`ratios[k]`: frame k−1's
+    scale over frame k's, k ≥ 1; None where it could not be measured: taken as no change)."""
+    logs = np.array([np.log(r) if r is not None and np.isfinite(r) and r > 0 else 0.0
+                     for r in ratios[1:]], np.float64)
+    chain = np.concatenate([[0.0], np.cumsum(logs)])  # log scale that aligns frame k to frame 0
+    half = max(0, int(window) // 2)
+    n = len(chain)
+    smooth = np.array([chain[max(0, k - half): k + half + 1].mean() for k in range(n)])
+    return np.exp(chain - smooth)

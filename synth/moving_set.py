@@ -1,4 +1,5 @@
-"""An analytic set seen by a moving pinhole camera, with exact ground truth (numpy only).
+"""An analytic set seen by a moving pinhole camera, with exact ground truth (numpy), and a Cycles
+render of it (`render_clip`, bpy) so that a network can be run on the same shot.
 
 The set is the inside of a room with two solid boxes standing on its floor. Everything is
 ray-cast in closed form, so a frame's "prediction" (per-pixel points along the pixel rays, as the
@@ -164,3 +165,87 @@ def surface_distance(points: np.ndarray, boxes=BOXES) -> np.ndarray:
         inside = np.min(np.concatenate([p - blo, bhi - p], axis=1), axis=1)
         best = np.minimum(best, np.where(outside > 0, outside, np.abs(inside)))
     return best
+
+
+def _box_mesh(name: str, lo: np.ndarray, hi: np.ndarray):
+    import bpy
+    corners = [(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    faces = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(float(v) for v in c) for c in corners], [], faces)
+    return mesh
+
+
+def _checker_material():
+    """Emission of a world-space 0.5 m checker in the two colours of `colour` (Blender's
+    checker picks its first colour where the cell indices sum to an odd number, as `colour`)."""
+    import bpy
+    mat = bpy.data.materials.new("Set")
+    mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    nodes.clear()
+    geo = nodes.new("ShaderNodeNewGeometry")
+    checker = nodes.new("ShaderNodeTexChecker")
+    checker.inputs["Scale"].default_value = 2.0
+    for socket, rgb in (("Color1", (200, 80, 40)), ("Color2", (40, 120, 200))):
+        lin = [((c / 255) / 12.92) if c / 255 <= 0.04045 else ((c / 255 + 0.055) / 1.055) ** 2.4
+               for c in rgb]
+        checker.inputs[socket].default_value = (*lin, 1.0)
+    emit = nodes.new("ShaderNodeEmission")
+    out = nodes.new("ShaderNodeOutputMaterial")
+    links.new(geo.outputs["Position"], checker.inputs["Vector"])
+    links.new(checker.outputs["Color"], emit.inputs["Color"])
+    links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    return mat
+
+
+def render_clip(truth: Truth, path: str, samples: int = 8) -> str:
+    """Render the set along the truth's camera path with Cycles into a lossless movie at `path`
+    (FFV1 .mkv through PyAV), frame v = the truth's frame v. Uses (and empties) the current
+    file's scene; returns the path."""
+    import tempfile
+
+    import av
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    mat = _checker_material()
+    for i, (lo, hi) in enumerate((ROOM, *truth.boxes(1))):
+        obj = bpy.data.objects.new(f"Set {i}", _box_mesh(f"Set {i}", lo, hi))
+        obj.data.materials.append(mat)
+        scene.collection.objects.link(obj)
+    if truth.mover is not None:
+        raise ValueError("render_clip renders the static set only")
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    scene.collection.objects.link(cam)
+    cam.data.sensor_fit = "HORIZONTAL"
+    cam.data.sensor_width = 36.0
+    cam.data.lens = truth.f_px * 36.0 / truth.width
+    cam.data.clip_start = 0.01
+    scene.camera = cam
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples = int(samples)
+    scene.cycles.use_denoising = False
+    scene.render.resolution_x, scene.render.resolution_y = truth.width, truth.height
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    scene.render.image_settings.file_format = "PNG"
+    container = av.open(str(path), "w")
+    stream = container.add_stream("ffv1", rate=24)
+    stream.width, stream.height, stream.pix_fmt = truth.width, truth.height, "bgr0"
+    with tempfile.TemporaryDirectory() as tmp:
+        for v in range(1, truth.n + 1):
+            from mathutils import Matrix
+            cam.matrix_world = Matrix(truth.camera_matrix(v).tolist())
+            scene.render.filepath = os.path.join(tmp, f"f{v:04d}.png")
+            bpy.ops.render.render(write_still=True)
+            img = bpy.data.images.load(scene.render.filepath)
+            px = np.array(img.pixels[:], np.float32).reshape(truth.height, truth.width, 4)
+            bpy.data.images.remove(img)
+            rgb = np.clip(np.rint(px[::-1, :, :3] * 255), 0, 255).astype(np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                container.mux(packet)
+    for packet in stream.encode():
+        container.mux(packet)
+    container.close()
+    return str(path)
