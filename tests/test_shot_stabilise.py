@@ -126,3 +126,71 @@ def test_bad_stabilise_mode_is_refused(bpy_fresh, tmp_path):
                                  cache_dir=str(tmp_path / "c"), stabilise="wobbly")
     assert "stabilise 'wobbly'" in str(err.value) and "\n" not in str(err.value)
     assert _scene_counts() == before
+
+
+_rng = np.random.default_rng(11)
+LENS_NOISE = np.exp(0.03 * _rng.standard_normal(N + 1))  # ~3 % focal
+CENTRE_NOISE = 1.5 * _rng.standard_normal((N + 1, 2))    # ~1.5 px principal point
+
+
+def lens_noise_runner(truth: Truth):
+    """A network that gets each frame's focal length ~3 % and principal point ~1.5 px wrong (its
+    distances are right)."""
+    import os
+
+    def runner(request, on_event):
+        os.makedirs(request["out_dir"], exist_ok=True)
+        for i, v in enumerate(request["frames"]):
+            pred = truth.prediction(int(v))
+            f = truth.f_px * float(LENS_NOISE[v])
+            cx, cy = np.array([truth.width, truth.height]) / 2 + CENTRE_NOISE[v]
+            u, w = np.meshgrid(np.arange(truth.width) + 0.5, np.arange(truth.height) + 0.5)
+            wrong = np.stack([(u - cx) / f, (w - cy) / f, np.ones_like(u)], -1)
+            wrong /= np.linalg.norm(wrong, axis=-1, keepdims=True)
+            dist = np.linalg.norm(pred["points"], axis=-1, keepdims=True)
+            np.savez(os.path.join(request["out_dir"], f"frame_{int(v):06d}.npz"),
+                     points=(wrong * dist).astype(np.float32), image=pred["image"],
+                     frame=np.int64(v))
+            on_event({"event": "frame", "frame": int(v), "done": i + 1,
+                      "total": len(request["frames"])})
+        return {"ok": True}
+
+    return runner
+
+
+def _fitted(truth: Truth, pc2_path) -> np.ndarray:
+    """Per-frame (fx, fy, cx, cy) of the cached rays."""
+    from unik3d_blender.video.fuse import fit_pinhole_grid
+    _, data = pc2.read(pc2_path)
+    g = Grid(truth.width, truth.height, 1)
+    return np.array([fit_pinhole_grid(np.asarray(d), g.rows, g.cols)[0] for d in data])
+
+
+def test_scale_and_lens_smooths_the_lens_and_the_camera_matches_the_geometry(bpy_fresh, tmp_path):
+    from bpy_extras.object_utils import world_to_camera_view
+    truth = Truth(n=N)
+    _, _, off = _run(tmp_path, True, "off", runner=lens_noise_runner(truth), name="off")
+    fit_off = _fitted(truth, off["cache"])
+    spread_off = np.std(np.log(fit_off[:, 0]))
+    truth, scene, on = _run(tmp_path, True, "scale+lens", runner=lens_noise_runner(truth), name="on")
+    fit_on = _fitted(truth, on["cache"])
+    spread_on = np.std(np.log(fit_on[:, 0]))
+    assert spread_off > 0.02 and spread_on < 0.4 * spread_off, (spread_on, spread_off)
+    assert np.std(fit_on[:, 2]) < 0.5 * np.std(fit_off[:, 2])  # the principal point too
+    # The rig camera's keyed lens projects every frame's geometry onto its own pixels.
+    scene.render.resolution_x, scene.render.resolution_y = truth.width, truth.height
+    scene.render.resolution_percentage = 100
+    cam = on["objects"]["camera"]
+    g = Grid(truth.width, truth.height, 1)
+    rows, cols = g.pixels()
+    from mathutils import Vector
+    for t in (START, START + 7, START + N - 1):
+        world = world_vertices(on["objects"]["mesh"], scene, t)
+        ndc = np.array([world_to_camera_view(scene, cam, Vector(p))[:2] for p in world[::37]])
+        px = np.stack([ndc[:, 0] * truth.width, (1 - ndc[:, 1]) * truth.height], 1)
+        want = np.stack([cols[::37] + 0.5, rows[::37] + 0.5], 1)
+        assert np.abs(px - want).max() < 0.05, (t, np.abs(px - want).max())
+    # The records (and the summary's lens figures) follow the smoothed lens.
+    meta = shot.load_meta(on["meta"])
+    focals = np.array([r["lens"]["lens"] for r in meta["records"]])
+    assert np.std(np.log(focals)) < 0.4 * spread_off

@@ -2,7 +2,7 @@
 
     python -m unik3d_blender VIDEO --frames A-B [--step S] [--lock-lens] [--lens-frames A-B]
         [--weights W] [--resolution-level L] [--python P] [--cache DIR]
-        [--open TRACKED.blend --along-camera NAME] [--stabilise off|scale] -o SHOT.blend
+        [--open TRACKED.blend --along-camera NAME] [--stabilise off|scale|scale+lens] -o SHOT.blend
     python -m unik3d_blender --combine CACHE_DIR -o SHOT.blend
 
 Frame N is the N-th frame of the video (1-based, as Blender numbers a strip placed at frame 1)
@@ -90,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "tracked camera) instead of an empty file")
     p.add_argument("--along-camera", metavar="NAME",
                    help="follow this animated camera (in --open's file): geometry in world space")
-    p.add_argument("--stabilise", default="off", choices=("off", "scale"),
-                   help="scale: align each frame's distance scale to its neighbours")
+    p.add_argument("--stabilise", default="off", choices=("off", "scale", "scale+lens"),
+                   help="scale: align each frame's distance scale to its neighbours; scale+lens: "
+                        "also smooth the per-frame lens")
     p.add_argument("-o", "--output", required=True, help="the .blend to write")
     return p
 

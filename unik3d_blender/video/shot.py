@@ -118,7 +118,7 @@ class ShotJob:
     scene: object = None
     blend_dir: str | None = None
     along_camera: object = None    # an animated camera the rig follows (checked by along.py)
-    stabilise: str = "off"         # "off" | "scale" (shot_stabilise.py)
+    stabilise: str = "off"         # "off" | "scale" | "scale+lens" (shot_stabilise.py)
     # -- state --
     meta: dict = field(default_factory=dict)
     objects: dict | None = None
@@ -336,9 +336,14 @@ class ShotJob:
         if self.stabilise == "off" or self.done < self.total or self.meta.get("stabilise"):
             return
         from .shot_stabilise import stabilise_cache
+        lens = self.stabilise == "scale+lens" and not self.lock_lens  # a locked lens is steady
         factors = stabilise_cache(self.pc2_path, self.grid, self.meta["records"],
-                                  (self.objects or {}).get("rig"), self.scene)
+                                  (self.objects or {}).get("rig"), self.scene, lens=lens)
         self.meta["stabilise"] = {"mode": self.stabilise, "scales": factors}
+        if lens:
+            _write_records(self.records_path, self.meta["records"])
+            for i, rec in enumerate(self.meta["records"]):
+                self._key_camera(rec, i == 0)
         self._write_meta()
         if self.objects:
             self.objects["collection"]["unik3d_scale_factors"] = factors

@@ -40,8 +40,11 @@ def _poses(rig, scene, timeline: list[int]) -> list[np.ndarray]:
     return out
 
 
-def stabilise_cache(pc2_path, grid: Grid, records: list[dict], rig=None, scene=None) -> list[float]:
-    """Scale every sample of the PC2 at `pc2_path` in place; returns the per-frame factors."""
+def stabilise_cache(pc2_path, grid: Grid, records: list[dict], rig=None, scene=None,
+                    lens: bool = False) -> list[float]:
+    """Scale every sample of the PC2 at `pc2_path` in place; returns the per-frame factors.
+    With `lens`, each frame's rays are also moved to the smoothed pinhole and its record's
+    "lens" updated to match (the records are changed in place)."""
     head = pc2.read_header(pc2_path)
     shape = (head["samples"], head["points"], 3)
     data = np.memmap(pc2_path, dtype="<f4", mode="r+", offset=pc2.HEADER_SIZE, shape=shape)
@@ -64,6 +67,16 @@ def stabilise_cache(pc2_path, grid: Grid, records: list[dict], rig=None, scene=N
     factors = stabilise.factors(ratios)
     for k, factor in enumerate(factors):
         data[k] *= np.float32(factor)
+    if lens:
+        fits = [stabilise.projection(np.asarray(data[k]), grid.rows, grid.cols)
+                for k in range(shape[0])]
+        smooth = stabilise.smooth_intrinsics(fits)
+        for k in range(shape[0]):
+            if fits[k] is None or records[k].get("lens") is None:
+                continue
+            data[k] = stabilise.reproject(data[k], grid.rows, grid.cols, smooth[k])
+            records[k]["lens"] = stabilise.adjusted_lens(records[k]["lens"], fits[k], smooth[k],
+                                                         grid.width, grid.height)
     data.flush()
     del data
     return [float(f) for f in factors]

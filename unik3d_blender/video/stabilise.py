@@ -23,7 +23,7 @@ import numpy as np
 from .fuse import CV_TO_LOCAL, projection
 from .solve_scale import sample_distance
 
-MODES = ("off", "scale")
+MODES = ("off", "scale", "scale+lens")
 # Frames in the centred moving average: independent per-frame scale noise shrinks by ~√9 = 3,
 # and a real change of the network's scale slower than ~a third of a second at 24 fps is kept.
 WINDOW = 9
@@ -82,6 +82,55 @@ def pair_ratio(prev_local: np.ndarray, local: np.ndarray, rows: np.ndarray, cols
     r = here[ok] / seen[ok]
     # Occlusions and things that moved give ratios far off; the median ignores them.
     return float(np.median(r))
+
+
+def moving_average(values: np.ndarray, window: int = WINDOW) -> np.ndarray:
+    """Centred moving average over `window` frames (shorter at the ends), along axis 0."""
+    values = np.asarray(values, np.float64)
+    half = max(0, int(window) // 2)
+    return np.array([values[max(0, k - half): k + half + 1].mean(axis=0)
+                     for k in range(len(values))])
+
+
+def smooth_intrinsics(fits: list) -> list:
+    """(fx, fy, cx, cy) per frame (None where a frame had no pinhole fit) → the centred moving
+    average of the fitted frames' (log focal lengths, principal point); None stays None."""
+    idx = [k for k, f in enumerate(fits) if f is not None]
+    if not idx:
+        return list(fits)
+    arr = np.array([fits[k] for k in idx], np.float64)
+    arr[:, :2] = np.log(arr[:, :2])
+    sm = moving_average(arr)
+    sm[:, :2] = np.exp(sm[:, :2])
+    out = list(fits)
+    for j, k in enumerate(idx):
+        out[k] = sm[j]
+    return out
+
+
+def reproject(local: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+              intrinsics: np.ndarray) -> np.ndarray:
+    """Camera-local grid points (Blender axes) with their distances kept and their rays those of
+    the pinhole `intrinsics` (fx, fy, cx, cy) at the grid's pixel centres."""
+    fx, fy, cx, cy = intrinsics
+    r, c = np.meshgrid(rows + 0.5, cols + 0.5, indexing="ij")
+    d = np.stack([(c.ravel() - cx) / fx, (r.ravel() - cy) / fy, np.ones(r.size)], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    dist = np.linalg.norm(np.asarray(local, np.float64), axis=1, keepdims=True)
+    return d * CV_TO_LOCAL * dist
+
+
+def adjusted_lens(lens: dict, old: np.ndarray, new: np.ndarray, width: int, height: int) -> dict:
+    """A `camera_fit.fit_pinhole` lens moved from intrinsics `old` to `new`: the focal length in
+    proportion, the shift by the principal point's move (Blender's shift is in units of the
+    larger picture side; +x shows more of the right, +y more of the top)."""
+    side = float(max(width, height))
+    out = dict(lens)
+    out["lens"] = float(lens["lens"]) * float(new[0] / old[0])
+    out["shift_x"] = float(lens["shift_x"]) + float(old[2] - new[2]) / side
+    out["shift_y"] = float(lens["shift_y"]) + float(new[3] - old[3]) / side
+    out["hfov_deg"] = float(np.degrees(2 * np.arctan(width / (2 * new[0]))))
+    return out
 
 
 def factors(ratios: list, window: int = WINDOW) -> np.ndarray:

@@ -76,6 +76,8 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         ("off", "Off", "Each frame's distances as predicted"),
         ("scale", "Scale", "Align each frame's distance scale to its neighbours (steadier set; "
                            "the factors are stored on the shot)"),
+        ("scale+lens", "Scale and Lens", "Also smooth the per-frame lens over time (not with Lock "
+                                         "Lens)"),
     ])
     run_modal: BoolProperty(default=False, options={'HIDDEN', 'SKIP_SAVE'})
 
