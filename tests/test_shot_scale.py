@@ -246,3 +246,34 @@ def test_operator_scales_the_solve_and_reports_refusals(setup):
         assert _state(scene) == before
     finally:
         ui.unregister()
+
+
+def test_cli_reconstructs_along_the_solved_camera_and_scales_the_solve(bpy_fresh, tmp_path,
+                                                                       monkeypatch):
+    """`--open tracked.blend --along-camera Solved --scale-solve CLIP`, in-process with the exact
+    predictions standing in for the worker."""
+    from unik3d_blender import video_cli
+    truth = Truth()
+    movie = make_clip(tmp_path / "plate.mkv", n=truth.n)
+    scene = bpy.context.scene
+    clip = solved_clip(movie, truth)
+    solver_camera(scene, clip)
+    tracked = tmp_path / "tracked.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(tracked))
+    monkeypatch.setattr(uvideo, "_default_runner", lambda *a: truth_runner(truth))
+    out = tmp_path / "shot.blend"
+    rc = video_cli.main([str(movie), "--open", str(tracked), "--along-camera", "Solved",
+                         "--scale-solve", clip.name, "--cache", str(tmp_path / "c"), "-o", str(out)])
+    assert rc == 0 and out.exists()
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    scene = bpy.context.scene
+    cam = bpy.data.objects["Solved"]
+    rig = next(o for o in bpy.data.objects if o.get("unik3d_along_camera") == "Solved")
+    factor = cam["unik3d_solve_scale"]
+    assert cam.scale[0] == pytest.approx(USER_SCALE * factor, rel=1e-5)
+    # Measured again on the saved file, the solve is metric, and the rig rides with the camera.
+    again = clip_scale.scale_solve(bpy.data.movieclips[0], scene, apply=False)
+    assert again["factor"] == pytest.approx(1.0, rel=1e-3)
+    scene.frame_set(5)
+    np.testing.assert_allclose(np.array(rig.matrix_world.translation),
+                               np.array(cam.matrix_world.translation), atol=1e-5)

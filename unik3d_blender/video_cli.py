@@ -2,7 +2,8 @@
 
     python -m unik3d_blender VIDEO --frames A-B [--step S] [--lock-lens] [--lens-frames A-B]
         [--weights W] [--resolution-level L] [--python P] [--cache DIR]
-        [--open TRACKED.blend --along-camera NAME] [--stabilise off|scale|scale+lens] -o SHOT.blend
+        [--open TRACKED.blend --along-camera NAME --scale-solve CLIP]
+        [--stabilise off|scale|scale+lens] -o SHOT.blend
     python -m unik3d_blender --combine CACHE_DIR -o SHOT.blend
 
 Frame N is the N-th frame of the video (1-based, as Blender numbers a strip placed at frame 1)
@@ -90,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "tracked camera) instead of an empty file")
     p.add_argument("--along-camera", metavar="NAME",
                    help="follow this animated camera (in --open's file): geometry in world space")
+    p.add_argument("--scale-solve", metavar="CLIP",
+                   help="after reconstructing, scale this Movie Clip's camera solve (in --open's "
+                        "file) to metres from the shot's distances")
     p.add_argument("--stabilise", default="off", choices=("off", "scale", "scale+lens"),
                    help="scale: align each frame's distance scale to its neighbours; scale+lens: "
                         "also smooth the per-frame lens")
@@ -208,6 +212,11 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
         lens_frames = list(range(a, b + 1, args.step))
     cache = Path(args.cache).resolve() if args.cache else out.parent / f"{video.stem}_unik3d"
     scene = bpy.context.scene
+    clip = None
+    if args.scale_solve:
+        clip = bpy.data.movieclips.get(args.scale_solve)
+        if clip is None:
+            return _fail(f"--scale-solve {args.scale_solve!r}: no movie clip of that name")
     start = time.perf_counter()
     interrupted = False
     try:
@@ -227,6 +236,10 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
     objects = summary["objects"]
     if not objects:
         return _fail("no frames were reconstructed")
+    if clip is not None and not interrupted:
+        from .video.clip_scale import scale_solve
+        print(f"unik3d video: {scale_solve(clip, scene, summary['meta'])['message']}",
+              file=sys.stderr)
     fps = (job.last_reply or {}).get("video", {}).get("fps") or job.source.fps
     _setup_scene(scene, objects, job.timeline[0], job.timeline[-1], job.grid.width, job.grid.height,
                  fps, str(video))
