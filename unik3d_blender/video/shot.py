@@ -31,7 +31,7 @@ import bpy
 
 from ..camera_fit import fit_pinhole
 from ..errors import AddonError
-from . import build, pc2
+from . import along, attrs, build, pc2
 from .grid import DEFAULT_MAX_VERTICES, Grid, auto_stride
 from .strip import Source
 
@@ -117,6 +117,8 @@ class ShotJob:
     build_objects: bool = True
     scene: object = None
     blend_dir: str | None = None
+    along_camera: object = None    # an animated camera the rig follows (checked by along.py)
+    stabilise: str = "off"         # "off" | "scale" | "scale+lens" (shot_stabilise.py)
     # -- state --
     meta: dict = field(default_factory=dict)
     objects: dict | None = None
@@ -136,6 +138,7 @@ class ShotJob:
         self.pc2_path = self.cache_dir / f"{self.tag}.pc2"
         self.meta_path = self.cache_dir / f"{self.tag}.json"
         self.records_path = records_path(self.meta_path)
+        self.attrs_path = attrs.path_for(self.pc2_path)
         # Worker outputs are only reused for the same network, resolution and lens mode.
         digest = hashlib.sha1(self.model_key.encode("utf-8")).hexdigest()[:8]
         key = f"r{self.resolution_level}" + ("_lock" if self.lock_lens else "") + f"_{digest}"
@@ -147,7 +150,9 @@ class ShotJob:
                 "video_frames": self.video_frames, "timeline": self.timeline, "step": self.step,
                 "resolution_level": self.resolution_level, "lock_lens": self.lock_lens,
                 "lens_frames": self.lens_frames, "max_vertices": self.max_vertices,
-                "model": self.model_key}
+                "model": self.model_key,
+                # Only when on, so that caches made before the option still resume.
+                **({"stabilise": self.stabilise} if self.stabilise != "off" else {})}
 
     @property
     def total(self) -> int:
@@ -174,7 +179,7 @@ class ShotJob:
         else:
             # Other settings for this range: start over. Only this range's files go (a chunk of
             # the same shot may be running into the same folder).
-            stale = [self.pc2_path, self.meta_path, self.records_path]
+            stale = [self.pc2_path, self.meta_path, self.records_path, self.attrs_path]
             stale += [self.npz_dir / f"frame_{n:06d}.npz" for n in self.video_frames]
             for path in stale:
                 if path.exists():
@@ -193,7 +198,7 @@ class ShotJob:
                 "out_dir": str(self.npz_dir), "lock_lens": bool(self.lock_lens),
                 "lens_samples": int(self.lens_samples),
                 "lens_frames": list(self.lens_frames or self.video_frames),
-                "keys": ["points", "intrinsics"]}
+                "keys": ["points", "intrinsics", "image", "confidence"]}
 
     # -- ingest --------------------------------------------------------------------------------
     def on_event(self, msg: dict) -> None:
@@ -219,6 +224,8 @@ class ShotJob:
                 if "frame" in data.files and int(data["frame"]) != n:
                     raise AddonError(f"{path}: holds frame {int(data['frame'])}, expected {n}")
                 points = data["points"]
+                image = data["image"] if "image" in data.files else None
+                confidence = data["confidence"] if "confidence" in data.files else None
         except (OSError, ValueError, KeyError) as exc:
             raise AddonError(f"{path}: not a readable frame ({exc})") from None
         h, w = points.shape[:2]
@@ -233,6 +240,7 @@ class ShotJob:
             if self.writer.samples > self.done:
                 self.writer.truncate(self.done)
         self.writer.append(positions)
+        attrs.append(self.attrs_path, self.grid, image, confidence, self.done)
         try:
             lens = fit_pinhole(points)  # the points' directions are the rays
         except AddonError:  # no forward-looking rays this frame: leave the lens unkeyed
@@ -275,6 +283,7 @@ class ShotJob:
             build.attach_cache(found["mesh"], cache, self.timeline[0], self.step)
             if not resume and found.get("camera") is not None:
                 build.clear_lens_keys(found["camera"].data)
+            along.attach(found["rig"], self.along_camera)
             return
         if positions is None:
             # Resuming into a file without the objects: rebuild them from the cache.
@@ -288,6 +297,7 @@ class ShotJob:
         self.objects = build.build_objects(
             self.name, self.grid, positions, footprint, texture, cache, self.timeline[0],
             self.step, scene, outputs=self.outputs, created=self.created)
+        along.attach(self.objects["rig"], self.along_camera)
         cam = self.objects.get("camera")
         if cam is not None:
             records = self.meta.get("records", [])
@@ -318,7 +328,26 @@ class ShotJob:
         if reply and self.meta.get("records"):
             self._write_meta()
         self.close()
+        self._stabilise()
         return self.summary()
+
+    def _stabilise(self) -> None:
+        """Once the shot is complete (and only once), scale its frames in place."""
+        if self.stabilise == "off" or self.done < self.total or self.meta.get("stabilise"):
+            return
+        from .shot_stabilise import stabilise_cache
+        lens = self.stabilise == "scale+lens" and not self.lock_lens  # a locked lens is steady
+        factors = stabilise_cache(self.pc2_path, self.grid, self.meta["records"],
+                                  (self.objects or {}).get("rig"), self.scene, lens=lens)
+        self.meta["stabilise"] = {"mode": self.stabilise, "scales": factors}
+        if lens:
+            _write_records(self.records_path, self.meta["records"])
+            for i, rec in enumerate(self.meta["records"]):
+                self._key_camera(rec, i == 0)
+        self._write_meta()
+        if self.objects:
+            self.objects["collection"]["unik3d_scale_factors"] = factors
+            self.objects["mesh"].update_tag()
 
     def close(self) -> None:
         if self.writer is not None:
@@ -346,6 +375,8 @@ class ShotJob:
                "meta": str(self.meta_path), "objects": self.objects or {}}
         if self.meta.get("lens"):
             out["lens"] = self.meta["lens"]
+        if self.meta.get("stabilise"):
+            out["scales"] = list(self.meta["stabilise"]["scales"])
         if not self.lock_lens:
             fovs = [r["lens"]["hfov_deg"] for r in self.meta.get("records", []) if r.get("lens")]
             if fovs:

@@ -16,6 +16,7 @@ from bpy.types import Operator, Panel
 from .. import compat
 from ..errors import AddonError
 from ..ui import preferences, progress
+from . import clip_ui, fuse_ui
 
 # The one strip run the UI is doing (the worker answers one request at a time).
 _RUNNING: dict = {"op": None, "status": ""}
@@ -67,6 +68,17 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         ("120000", "Medium", "About 120k vertices per frame"),
         ("500000", "High", "About 500k vertices per frame (large cache)"),
     ])
+    along_camera: StringProperty(
+        name="Along Camera", default="",
+        description="An animated (tracked) camera the shot follows, so each frame's geometry lands "
+                    "in world space; empty: a static rig")
+    stabilise: EnumProperty(name="Stabilise", default="off", items=[
+        ("off", "Off", "Each frame's distances as predicted"),
+        ("scale", "Scale", "Align each frame's distance scale to its neighbours (steadier set; "
+                           "the factors are stored on the shot)"),
+        ("scale+lens", "Scale and Lens", "Also smooth the per-frame lens over time (not with Lock "
+                                         "Lens)"),
+    ])
     run_modal: BoolProperty(default=False, options={'HIDDEN', 'SKIP_SAVE'})
 
     @classmethod
@@ -99,6 +111,8 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         sub.enabled = self.lock_lens
         sub.prop(self, "lens_samples")
         layout.prop(self, "cache_dir")
+        layout.prop_search(self, "along_camera", context.scene, "objects")
+        layout.prop(self, "stabilise")
 
     def _job(self, context):
         from . import _model_key, make_strip_job
@@ -114,7 +128,8 @@ class UNIK3D_OT_reconstruct_strip(Operator):
                              resolution_level=level, outputs=outputs, lock_lens=self.lock_lens,
                              lens_samples=self.lens_samples, cache_dir=self.cache_dir or None,
                              max_vertices=int(self.density),
-                             model_key=_model_key(settings["weights"]))
+                             model_key=_model_key(settings["weights"]),
+                             along_camera=self.along_camera or None, stabilise=self.stabilise)
         return job, settings
 
     def invoke(self, context, event):
@@ -216,6 +231,7 @@ def _draw_strip_box(layout, context) -> None:
         layout.label(text=f"{strip.name}: frames {int(strip.frame_final_start)}-"
                           f"{int(strip.frame_final_end) - 1}", icon='SEQUENCE')
     layout.operator(UNIK3D_OT_reconstruct_strip.bl_idname, icon='SEQUENCE')
+    layout.operator(fuse_ui.UNIK3D_OT_fuse_shot.bl_idname, icon='OUTLINER_DATA_POINTCLOUD')
 
 
 class UNIK3D_PT_strip_sequencer(Panel):
@@ -241,7 +257,8 @@ class UNIK3D_PT_strip_view3d(Panel):
         _draw_strip_box(self.layout, context)
 
 
-CLASSES = (UNIK3D_OT_reconstruct_strip, UNIK3D_PT_strip_sequencer, UNIK3D_PT_strip_view3d)
+CLASSES = (UNIK3D_OT_reconstruct_strip, UNIK3D_PT_strip_sequencer, UNIK3D_PT_strip_view3d,
+           *clip_ui.CLASSES, *fuse_ui.CLASSES)
 
 
 # The Sequencer's Strip menu entry is ui/menus.py's: it shows once this operator is registered.
