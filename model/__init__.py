@@ -7,7 +7,11 @@ from .errors import UniK3DError
 __all__ = ["UniK3DError", "load"]
 
 
-def load(weights=None, device: str = "cpu", allow_network: bool = False, progress=None):
-    """Load weights and return a `model.predictor.Predictor` (torch is imported here, lazily)."""
+def load(weights=None, device: str = "cpu", allow_network: bool = False, progress=None,
+         precision: str = "exact"):
+    """Load weights and return a `model.predictor.Predictor` (torch is imported here, lazily).
+
+    precision: "exact" (fp32, the default) or "fast" (bf16 / fp16 where the hardware has it)."""
     from .predictor import load as _load
-    return _load(weights, device=device, allow_network=allow_network, progress=progress)
+    return _load(weights, device=device, allow_network=allow_network, progress=progress,
+                 precision=precision)

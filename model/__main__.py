@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution-level", type=int, default=9,
                    help="0..9 picks the network resolution band (official scripts: 9); -1 = the whole band")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps (default cpu)")
+    p.add_argument("--precision", default="exact", choices=("exact", "fast"),
+                   help="exact (fp32, default) or fast: bf16 on CPUs with AMX / AVX-512-BF16, fp16 "
+                        "on CUDA and MPS; runs exact, with a note, where the hardware lacks it")
     p.add_argument("--allow-network", action="store_true",
                    help="allow downloading a hub id's weights into the Hugging Face cache")
     p.add_argument("--out", required=True, help="the output .npz")
@@ -55,7 +58,8 @@ def run(args: argparse.Namespace) -> None:
     except ImportError as exc:
         missing = getattr(exc, "name", None) or str(exc)
         raise UniK3DError(f"{missing} is not installed for {sys.executable}") from None
-    pred = predictor.load(args.weights, device=args.device, allow_network=args.allow_network)
+    pred = predictor.load(args.weights, device=args.device, allow_network=args.allow_network,
+                          precision=args.precision)
     rays = runner.load_rays(args.rays, image.shape[:2])
     runner.predict_to_files(pred, image, args.out, camera=camera, rays=rays,
                             resolution_level=args.resolution_level, ply=args.ply)

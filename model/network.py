@@ -5,14 +5,13 @@
 """
 from __future__ import annotations
 
-from contextlib import nullcontext
-
 import torch
 from torch import nn
 
 from .angular import AngularModule, ray_field
 from .config import Arch
 from .encoder import Encoder
+from .precision import fp32_region
 from .radial import RadialModule
 
 
@@ -37,11 +36,6 @@ class Decoder(nn.Module):
         self.camera_token_adapter = ListAdapter(arch.embed_dim, d)
         self.angular_module = AngularModule(d, arch.decoder_heads, arch.expansion)
         self.radial_module = RadialModule(d, arch.decoder_heads, arch.expansion)
-
-
-def _no_autocast(x: torch.Tensor):
-    """Turns CUDA autocast off: the official SH ray field runs in fp32."""
-    return torch.autocast(device_type="cuda", enabled=False) if x.device.type == "cuda" else nullcontext()
 
 
 class UniK3D(nn.Module):
@@ -70,11 +64,14 @@ class UniK3D(nn.Module):
                 taps[f"enc_cls_{i}"] = c
         features = dec.input_adapter(feats)
         tokens = torch.cat(dec.camera_token_adapter(cls), dim=1)
-        K, sh = dec.angular_module(tokens, H, W)
-        if rays is None:
-            with _no_autocast(x):
+        # Under a fast-mode autocast the camera head and the SH ray field stay fp32 (the official
+        # code keeps the ray field fp32 on CUDA): a few tokens only, and every ray depends on them.
+        with fp32_region(x):
+            K, sh = dec.angular_module(tokens.float(), H, W)
+            if rays is None:
                 rays = ray_field(K, sh, H, W)
         logd, logc, lowres = dec.radial_module(features, rays, taps)
+        logd, logc = logd.float(), logc.float()     # the geometry below is fp32
         distance = torch.exp(logd.clamp(-8.0, 8.0) + 2.0)
         confidence = torch.exp(logc.clamp(-8.0, 10.0))
         points = rays * distance

@@ -3,12 +3,12 @@ official `infer` pipeline and returns numpy arrays at the input size."""
 from __future__ import annotations
 
 import copy
-from contextlib import nullcontext
 from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 
+from . import precision as _precision
 from . import preprocess
 from .config import Arch
 from .errors import UniK3DError
@@ -88,18 +88,25 @@ def _user_rays(rays: Any, hw: tuple[int, int]) -> torch.Tensor:
 class Predictor:
     """A loaded network on one device. `predict` is the public entry point."""
 
-    def __init__(self, net: UniK3D, device: torch.device, source: str = "", demo: bool = False) -> None:
+    def __init__(self, net: UniK3D, device: torch.device, source: str = "", demo: bool = False,
+                 precision: str | _precision.Plan = "exact") -> None:
         self.net = net
         self.arch: Arch = net.arch
         self.device = device
         self.source = source
         self.demo = demo
+        # exact: fp32 on every device. fast: model/precision.py (bf16 / fp16 autocast where the
+        # hardware has it; `precision_plan.note` says why when it fell back to exact).
+        self.precision_plan = (precision if isinstance(precision, _precision.Plan)
+                               else _precision.plan(device, precision))
+
+    @property
+    def precision(self) -> str:
+        """The precision that really runs: "exact" or "fast"."""
+        return self.precision_plan.effective
 
     def _autocast(self):
-        # The official `infer` runs under fp16 autocast when (and only when) CUDA is used.
-        if self.device.type == "cuda":
-            return torch.autocast(device_type="cuda", dtype=torch.float16)
-        return nullcontext()
+        return self.precision_plan.autocast()
 
     def run(self, rgb: torch.Tensor, plan: preprocess.Plan, gt_rays: torch.Tensor | None = None,
             intermediates: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
@@ -155,16 +162,23 @@ def to_numpy(out: Mapping[str, torch.Tensor], net_out: Mapping[str, torch.Tensor
 
 
 def from_state_dict(state_dict: Mapping[str, torch.Tensor], arch: Arch, device: str = "cpu",
-                    source: str = "checkpoint", demo: bool = False) -> Predictor:
+                    source: str = "checkpoint", demo: bool = False,
+                    precision: str = "exact") -> Predictor:
     dev = resolve_device(device)
-    return Predictor(build_network(state_dict, arch, dev, source), dev, source, demo)
+    plan = _precision.plan(dev, precision)
+    return Predictor(build_network(state_dict, arch, dev, source), dev, source, demo, plan)
 
 
 def load(weights: Any = None, device: str = "cpu", allow_network: bool = False,
-         progress: Callable | None = None) -> Predictor:
-    """Load a checkpoint (see model.weights) and return a Predictor on `device`."""
+         progress: Callable | None = None, precision: str = "exact") -> Predictor:
+    """Load a checkpoint (see model.weights) and return a Predictor on `device`.
+
+    precision: "exact" (fp32, the default) or "fast" (model/precision.py); when the hardware
+    cannot run fast, a one-line note goes to stderr and the predictor runs exact."""
     dev = resolve_device(device)
+    plan = _precision.plan(dev, precision)   # checked before the weights are read
     from .weights import load_checkpoint
     ckpt = load_checkpoint(weights, allow_network=allow_network, progress=progress)
+    _precision.report(plan.note)
     return Predictor(build_network(ckpt.state_dict, ckpt.arch, dev, ckpt.source), dev,
-                     ckpt.source, bool(ckpt.demo))
+                     ckpt.source, bool(ckpt.demo), plan)

@@ -88,7 +88,10 @@ class Worker:
             raise RequestError("load: \"weights\" must be a path, a hub id or null")
         if not isinstance(device, str):
             raise RequestError("load: \"device\" must be a string such as \"cpu\" or \"cuda\"")
-        key = (weights, device)
+        precision = req.get("precision") or "exact"
+        if precision not in ("exact", "fast"):
+            raise RequestError("load: \"precision\" must be \"exact\" or \"fast\"")
+        key = (weights, device, precision)
         if self.predictor is None or self.key != key:
             # Drop the old model first: holding two would double the memory for a moment.
             self.predictor, self.key = None, None
@@ -97,11 +100,13 @@ class Worker:
             predictor = _import("predictor")
             self.predictor = predictor.load(weights, device=device,
                                             allow_network=bool(req.get("allow_network", False)),
-                                            progress=self.progress)
+                                            progress=self.progress, precision=precision)
             self.key = key
         pred = self.predictor
+        plan = pred.precision_plan
         return {"ok": True, "arch": pred.arch.name, "weights": str(pred.source),
-                "demo": bool(getattr(pred, "demo", False)), "device": str(pred.device)}
+                "demo": bool(getattr(pred, "demo", False)), "device": str(pred.device),
+                "precision": plan.effective, **({"note": plan.note} if plan.note else {})}
 
     def predict(self, req: dict) -> dict:
         if self.predictor is None:

@@ -97,7 +97,7 @@ def test_load_predict_keep_model_and_survive_errors(client, tmp_path, fixture_ch
 
     reply, events = client.request("load", weights=str(weights), device="cpu", allow_network=False)
     assert reply == {"id": 2, "ok": True, "arch": "vits", "weights": str(weights.resolve()),
-                     "demo": False, "device": "cpu"}
+                     "demo": False, "device": "cpu", "precision": "exact"}
     assert {e["stage"] for e in events} == {"weights"}
     reply, events = client.request("load", weights=str(weights), device="cpu")
     assert reply["ok"] and events == []  # same weights and device: the loaded model is kept

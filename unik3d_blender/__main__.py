@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the fitted camera as official UniK3D camera JSON")
     p.add_argument("--python", default=None, help="interpreter with torch for the worker (default: this one)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps")
+    p.add_argument("--precision", default="exact", metavar="exact|fast",
+                   help="exact (fp32, default) or fast: bf16 on CPUs with AMX / AVX-512-BF16, fp16 "
+                        "on CUDA and MPS; runs exact, with a note, where the hardware lacks it")
     p.add_argument("--allow-network", action="store_true", help="allow downloading hub weights")
     p.add_argument("--mesh-step", type=_number, default=None,
                    help="mesh vertex every N pixels (default: ≤ ~1 M vertices)")
@@ -142,9 +145,9 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     camera = validate.load_camera_json(args.camera) if args.camera else None
     options = ReconstructOptions(
         weights=args.weights, resolution_level=args.resolution_level, outputs=args.outputs,
-        python=args.python, device=args.device, allow_network=args.allow_network,
-        mesh_step=args.mesh_step, points_step=args.points_step, max_stretch=args.max_stretch,
-        exact_rig=args.exact_rig)
+        python=args.python, device=args.device, precision=args.precision,
+        allow_network=args.allow_network, mesh_step=args.mesh_step, points_step=args.points_step,
+        max_stretch=args.max_stretch, exact_rig=args.exact_rig)
     outputs = options.outputs
     targets = {"blend": _check_target(args.output, "output", ".blend")}
     for key, ext in (("ply", ".ply"), ("glb", ".glb"), ("preview", ".png"), ("prediction", ".npz"),
@@ -187,6 +190,8 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         note = reconstruct.demo_note(made)
         if note:  # shown even with --quiet: the result is not what a real checkpoint gives
             sys.stderr.write(f"unik3d: NOTE: {note}\n")
+        if made.get("rig") is not None and made["rig"].get("unik3d_precision_note"):
+            sys.stderr.write(f"unik3d: NOTE: {made['rig']['unik3d_precision_note']}\n")
         summary = []
         if "mesh" in made:
             summary.append(f"mesh {len(made['mesh'].data.vertices):,} vertices")

@@ -88,6 +88,7 @@ class ReconstructJob:
         self.resolution_level = opts.resolution_level
         self.mesh_step, self.points_step = opts.mesh_step, opts.points_step
         self.max_stretch, self.device, self.allow_network = opts.max_stretch, opts.device, opts.allow_network
+        self.precision = opts.precision
         self.weights, self.worker_root, self.keep_prediction = opts.weights, opts.worker_root, opts.keep_prediction
         self.progress = progress or (lambda stage, fraction: None)
         self.scene = scene
@@ -208,7 +209,8 @@ class ReconstructJob:
                 self.request = self._prepare_request()
                 self._set_progress("load", 0.0)
                 self.load_reply = self.worker.ensure_loaded(self.weights, self.device, self.allow_network,
-                                                            on_event=self._on_event)
+                                                            on_event=self._on_event,
+                                                            precision=self.precision)
                 self.timings["load"] = time.perf_counter() - t
                 t = time.perf_counter()
                 reply = self.worker.request(self.request, on_event=self._on_event)
@@ -248,11 +250,12 @@ class ReconstructJob:
             raise
 
     def _after_hello(self) -> None:
-        if self.worker.is_loaded(self.weights, self.device, self.allow_network):
+        if self.worker.is_loaded(self.weights, self.device, self.allow_network, self.precision):
             self.load_reply = self.worker.load_reply
             self._submit_predict()
         else:
-            self._pending_id = self.worker.submit_load(self.weights, self.device, self.allow_network)
+            self._pending_id = self.worker.submit_load(self.weights, self.device, self.allow_network,
+                                                       self.precision)
             self._phase = "load"
             self.state = "loading"
             self._set_progress("load", 0.0)
@@ -341,6 +344,9 @@ class ReconstructJob:
                 "weights": (self.load_reply or {}).get("weights"),
                 "arch": (self.load_reply or {}).get("arch"),
                 "demo_weights": (self.load_reply or {}).get("demo"),
+                # What really ran (fast falls back to exact on hardware without it, with a note).
+                "precision": (self.load_reply or {}).get("precision"),
+                "precision_note": (self.load_reply or {}).get("note"),
                 "model_seconds": (self.predict_reply or {}).get("seconds"),
             }
             result = build.build_from_prediction(

@@ -22,6 +22,7 @@ class ReconstructOptions:
     outputs: tuple[str, ...] = validate.OUTPUTS
     python: str | None = None               # interpreter with torch for the worker
     device: str = "cpu"
+    precision: str = "exact"                # exact (fp32) | fast (bf16/fp16 where the hardware has it)
     allow_network: bool = False             # hub downloads
     mesh_step: int | None = None            # a mesh vertex every N pixels (None: automatic)
     points_step: int | None = None          # a point every N pixels (None: automatic)
@@ -37,6 +38,7 @@ class ReconstructOptions:
             "resolution_level": validate.check_resolution_level(self.resolution_level),
             "outputs": validate.check_outputs(self.outputs),
             "device": str(self.device or "cpu"),
+            "precision": validate.check_precision(self.precision),
             "allow_network": bool(self.allow_network),
             "mesh_step": validate.check_step(self.mesh_step, "mesh step"),
             "points_step": validate.check_step(self.points_step, "point step"),

@@ -45,6 +45,17 @@ def check_resolution_level(level: Any) -> int:
     return value
 
 
+PRECISIONS = ("exact", "fast")
+
+
+def check_precision(precision: Any) -> str:
+    """exact (fp32, the default) or fast (reduced precision where the hardware runs it natively)."""
+    value = precision.strip().lower() if isinstance(precision, str) else precision
+    if value not in PRECISIONS:
+        raise AddonError(f"precision must be exact or fast, got {precision!r}")
+    return value
+
+
 def check_step(step: Any, what: str) -> int | None:
     """A density option ("mesh step", "point step"): None (automatic) or a whole number ≥ 1."""
     if step is None:

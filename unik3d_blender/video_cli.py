@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="L", help="network input size 0-9 (default 9)")
     p.add_argument("--python", help="interpreter with torch for the worker (default: this one)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", default="exact", choices=("exact", "fast"),
+                   help="exact (fp32, default) or fast (bf16 / fp16 where the hardware has it)")
     p.add_argument("--outputs", default="mesh,points,camera")
     p.add_argument("--max-vertices", type=int, default=None, help="grid size per frame")
     p.add_argument("--cache", help="cache folder (default <folder of -o>/<video name>_unik3d)")
@@ -201,6 +203,7 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
         summary = reconstruct_video(
             str(video), frames, step=args.step, cache_dir=cache, lens_frames=lens_frames,
             python=args.python, weights=args.weights, device=args.device, scene=scene,
+            precision=args.precision,
             blend_dir=None, on_progress=_progress(start), resolution_level=args.resolution_level,
             lock_lens=args.lock_lens, lens_samples=args.lens_samples, outputs=outputs,
             max_vertices=args.max_vertices or DEFAULT_MAX_VERTICES, job_out=(holder := {}))
@@ -222,6 +225,8 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
     if (job.last_reply or {}).get("demo"):
         from .reconstruct import DEMO_NOTE
         print(f"unik3d video: NOTE: {DEMO_NOTE}", file=sys.stderr)
+    if (job.last_reply or {}).get("precision_note"):
+        print(f"unik3d video: NOTE: {job.last_reply['precision_note']}", file=sys.stderr)
     if interrupted:
         print("unik3d video: interrupted; run the same command again to resume", file=sys.stderr)
         return 130

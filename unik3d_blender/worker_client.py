@@ -66,7 +66,7 @@ class Worker:
         self.root = Path(root) if root is not None else PROJECT_ROOT
         self.proc: subprocess.Popen | None = None
         self.hello: dict | None = None
-        self.loaded: tuple | None = None     # (weights, device, allow_network) last loaded
+        self.loaded: tuple | None = None     # (weights, device, allow_network, precision) last loaded
         self.load_reply: dict | None = None
         self._loading: tuple | None = None   # what the load request in flight asked for
         self._ids = itertools.count(1)
@@ -279,28 +279,34 @@ class Worker:
             raise
 
     # -- loading weights: blocking (ensure_loaded) or not (submit_load, then loaded_with) --------
-    def is_loaded(self, weights: str | None, device: str = "cpu", allow_network: bool = False) -> bool:
+    def is_loaded(self, weights: str | None, device: str = "cpu", allow_network: bool = False,
+                  precision: str = "exact") -> bool:
         """Whether exactly these weights are loaded already (no load request needed)."""
-        return self.load_reply is not None and self.loaded == (weights, device, bool(allow_network))
+        return self.load_reply is not None and self.loaded == (weights, device, bool(allow_network),
+                                                               precision)
 
-    def _load_request(self, weights: str | None, device: str, allow_network: bool) -> dict:
-        self._loading = (weights, device, bool(allow_network))
-        return {"cmd": "load", "weights": weights, "device": device, "allow_network": bool(allow_network)}
+    def _load_request(self, weights: str | None, device: str, allow_network: bool,
+                      precision: str = "exact") -> dict:
+        self._loading = (weights, device, bool(allow_network), precision)
+        return {"cmd": "load", "weights": weights, "device": device, "allow_network": bool(allow_network),
+                "precision": precision}
 
-    def submit_load(self, weights: str | None, device: str = "cpu", allow_network: bool = False) -> int:
+    def submit_load(self, weights: str | None, device: str = "cpu", allow_network: bool = False,
+                    precision: str = "exact") -> int:
         """Send a load request without waiting; pass its ok reply to `loaded_with`."""
-        return self.submit(self._load_request(weights, device, allow_network))
+        return self.submit(self._load_request(weights, device, allow_network, precision))
 
     def loaded_with(self, reply: dict) -> None:
         """Record the ok reply of the last load request, so later runs skip loading."""
         self.loaded, self.load_reply = self._loading, reply
 
     def ensure_loaded(self, weights: str | None, device: str = "cpu", allow_network: bool = False,
-                      on_event: Callable[[dict], None] | None = None) -> dict:
+                      on_event: Callable[[dict], None] | None = None, precision: str = "exact") -> dict:
         """Load weights unless the same ones are loaded already; returns the load reply."""
-        if self.is_loaded(weights, device, allow_network):
+        if self.is_loaded(weights, device, allow_network, precision):
             return self.load_reply
-        reply = self.request(self._load_request(weights, device, allow_network), on_event=on_event)
+        reply = self.request(self._load_request(weights, device, allow_network, precision),
+                             on_event=on_event)
         if not reply.get("ok"):
             raise AddonError(reply.get("error") or "the worker could not load the weights")
         self.loaded_with(reply)

@@ -60,8 +60,8 @@ def job_kwargs(context, *, source: str, filepath: str, image: str, camera: str, 
     level = settings["resolution_level"] if resolution_level < 0 else resolution_level
     return {"image": target, "weights": weights, "camera": cam, "resolution_level": int(level),
             "outputs": outputs, "python": resolve_python(settings), "device": settings["device"],
-            "allow_network": allow_network, "mesh_step": int(mesh_step) or None,
-            "exact_rig": exact_rig}
+            "precision": settings["precision"], "allow_network": allow_network,
+            "mesh_step": int(mesh_step) or None, "exact_rig": exact_rig}
 
 
 def status(job) -> tuple[str, float]:
@@ -91,7 +91,8 @@ def cache_key(kwargs: dict[str, Any]) -> tuple | None:
             stamps.append(os.stat(path).st_mtime_ns if path else 0)
         except OSError:
             return None
-    return (image, camera, *stamps, kwargs["resolution_level"], kwargs["weights"], kwargs["device"])
+    return (image, camera, *stamps, kwargs["resolution_level"], kwargs["weights"], kwargs["device"],
+            kwargs.get("precision", "exact"))
 
 
 def cache_target() -> str:

@@ -252,6 +252,9 @@ class UNIK3D_OT_reconstruct_image(Operator):
         note = demo_note(created)
         if note:
             self.report({'WARNING'}, f"UniK3D {note}")
+        rig_obj = created.get("rig")
+        if rig_obj is not None and rig_obj.get("unik3d_precision_note"):
+            self.report({'WARNING'}, f"UniK3D {rig_obj['unik3d_precision_note']}")
 
 
 def draw_reconstruct_options(layout, props, context, show_source: bool = True) -> None:

@@ -33,6 +33,11 @@ DEVICES = (
     ("cuda", "CUDA", "NVIDIA GPU through CUDA (needs a CUDA build of torch)"),
     ("mps", "Metal", "Apple GPU through Metal Performance Shaders"),
 )
+PRECISIONS = (
+    ("exact", "Exact", "Full fp32 precision on every device (the reference numbers)"),
+    ("fast", "Fast", "bf16 on CPUs with AMX / AVX-512-BF16, fp16 on CUDA and Metal; slightly "
+                     "different numbers. Runs exact, with a note, where the hardware lacks it"),
+)
 MODEL_SOURCES = (
     ("DEFAULT", "Bundled", "The demo model shipped inside the add-on (model/weights_demo), when present"),
     ("HUB", "Hugging Face", "Official UniK3D weights, downloaded once into this add-on's user folder"),
@@ -52,6 +57,7 @@ DEFAULTS: dict[str, Any] = {
     "local_weights": "",
     "python": "",
     "device": "cpu",
+    "precision": "exact",
     "resolution_level": 9,
 }
 
@@ -121,6 +127,7 @@ def get_settings(context=None) -> dict[str, Any]:
     """The preferences as a plain dict; the defaults when the add-on isn't enabled.
 
     Keys: model_source, hub_variant, local_weights (absolute or ""), python (resolved), device,
+    precision,
     resolution_level, online_access, weights_dir.
     """
     values = dict(DEFAULTS)
@@ -180,6 +187,7 @@ class UNIK3D_AddonPreferences(AddonPreferences):
         name="Python", subtype='FILE_PATH', default=DEFAULTS["python"],
         description="Interpreter with torch that runs the inference worker (empty: $UNIK3D_PYTHON or Blender's own)")
     device: EnumProperty(name="Device", items=DEVICES, default=DEFAULTS["device"])
+    precision: EnumProperty(name="Precision", items=PRECISIONS, default=DEFAULTS["precision"])
     resolution_level: IntProperty(
         name="Resolution Level", min=0, max=9, default=DEFAULTS["resolution_level"],
         description="Network input size: 0 is the smallest and fastest, 9 the most detailed")
@@ -219,6 +227,7 @@ class UNIK3D_AddonPreferences(AddonPreferences):
         if self.worker_status:
             box.label(text=self.worker_status, icon='INFO')
         box.prop(self, "device")
+        box.prop(self, "precision")
         box.prop(self, "resolution_level")
 
 

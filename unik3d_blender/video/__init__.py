@@ -62,8 +62,8 @@ def make_strip_job(strip=None, scene=None, *, frame_start: int | None = None,
                          blend_dir=_blend_dir())
 
 
-def _default_runner(python, weights, device, allow_network) -> _shot.Runner:
-    return _shot.worker_runner(python, weights, device, allow_network)
+def _default_runner(python, weights, device, allow_network, precision="exact") -> _shot.Runner:
+    return _shot.worker_runner(python, weights, device, allow_network, precision)
 
 
 def reconstruct_strip(strip=None, scene=None, *, runner: _shot.Runner | None = None,
@@ -87,7 +87,7 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
                       n_frames: int | None = None, lens_frames: list[int] | None = None,
                       runner: _shot.Runner | None = None, python: str | None = None,
                       weights: str | None = None, device: str = "cpu", allow_network: bool = False,
-                      scene=None, blend_dir: str | None = None,
+                      precision: str = "exact", scene=None, blend_dir: str | None = None,
                       on_progress: Callable[[_shot.ShotJob], None] | None = None,
                       job_out: dict | None = None, **options) -> dict:
     """Headless: reconstruct video frames (1-based, keyed on the same timeline frames).
@@ -119,7 +119,7 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
                         blend_dir=blend_dir, **options)
     if job_out is not None:
         job_out["job"] = job
-    runner = runner or _default_runner(python, weights, device, allow_network)
+    runner = runner or _default_runner(python, weights, device, allow_network, precision)
     return _shot.run(job, runner, on_progress)
 
 

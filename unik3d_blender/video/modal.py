@@ -14,10 +14,11 @@ from .shot import ShotJob
 
 class StripRun:
     def __init__(self, job: ShotJob, python: str | None, weights: str | None, device: str = "cpu",
-                 allow_network: bool = False):
+                 allow_network: bool = False, precision: str = "exact"):
         self.job = job
         self.python, self.weights, self.device = python, weights, device
         self.allow_network = bool(allow_network)
+        self.precision = precision
         self.worker = None
         self.rid: int | None = None
         self.stage = "idle"          # idle → load → frames → done | cancelled | failed
@@ -39,10 +40,11 @@ class StripRun:
             return True
         try:
             self.worker = worker_client.get_worker(self.python)
-            if self.worker.is_loaded(self.weights, self.device, self.allow_network):
+            if self.worker.is_loaded(self.weights, self.device, self.allow_network, self.precision):
                 self._submit_frames()
             else:
-                self.rid = self.worker.submit_load(self.weights, self.device, self.allow_network)
+                self.rid = self.worker.submit_load(self.weights, self.device, self.allow_network,
+                                                   self.precision)
                 self.stage = "load"
         except AddonError:
             self.job.close()

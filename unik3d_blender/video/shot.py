@@ -411,17 +411,19 @@ def run(job: ShotJob, runner: Runner, on_progress: Callable[[ShotJob], None] | N
 
 
 def worker_runner(python: str | None = None, weights: str | None = None, device: str = "cpu",
-                  allow_network: bool = False) -> Runner:
+                  allow_network: bool = False, precision: str = "exact") -> Runner:
     """A runner that uses the add-on's worker process (started and loaded as needed)."""
     from .. import worker_client
 
     def runner(request: dict, on_event: Callable[[dict], None]) -> dict:
         worker = worker_client.get_worker(python)
-        worker.ensure_loaded(weights, device, allow_network)
+        worker.ensure_loaded(weights, device, allow_network, precision=precision)
         try:
             reply = worker.request(request, on_event=on_event)
             # Carried along so the end-of-run message can say when the demo model was used.
             reply.setdefault("demo", bool((worker.load_reply or {}).get("demo")))
+            if (worker.load_reply or {}).get("note"):   # fast precision fell back to exact
+                reply.setdefault("precision_note", worker.load_reply["note"])
             return reply
         except BaseException:
             # A cancelled or failed run must not leave the worker busy on the rest of the frames.

@@ -26,7 +26,7 @@ def _settings(context) -> dict:
     values = preferences.get_settings(context)
     weights, allow_network = preferences.resolve_weights(values)
     return {"python": preferences.resolve_python(values), "weights": weights,
-            "allow_network": allow_network, "device": values["device"],
+            "allow_network": allow_network, "device": values["device"], "precision": values["precision"],
             "resolution_level": int(values["resolution_level"])}
 
 
@@ -133,7 +133,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
                 return self._start_modal(context, job, settings)
             from .shot import run, worker_runner
             runner = worker_runner(settings["python"], settings["weights"], settings["device"],
-                                   settings["allow_network"])
+                                   settings["allow_network"], settings["precision"])
             summary = run(job, runner)
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
@@ -150,7 +150,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
     def _start_modal(self, context, job, settings):
         from .modal import StripRun
         run = StripRun(job, settings["python"], settings["weights"], settings["device"],
-                       settings["allow_network"])
+                       settings["allow_network"], settings["precision"])
         if run.start():
             self._report(run.summary)
             return {'FINISHED'}
