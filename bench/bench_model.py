@@ -83,13 +83,16 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights or str(fixture_weights(Path(tmp) / "model.safetensors"))
         for precision in wanted:
+            # The worker's own default (model/threads.py), unless the caller set one.
+            env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
             res = subprocess.run([sys.executable, __file__, "--child", "--weights", weights,
                                   "--repeats", str(args.repeats), "--threads", str(args.threads),
-                                  "--precision", precision], check=True, capture_output=True, text=True)
+                                  "--precision", precision], check=True, capture_output=True, text=True,
+                                 env=env)
             r = json.loads(res.stdout.strip().splitlines()[-1])
             runs = ", ".join(f"{t:.2f}" for t in r["times_s"])
             print(f"\n{precision}: ViT-S 640x480 level 9 (net {r['net_hw'][0]}x{r['net_hw'][1]}), "
-                  f"{r['threads']} threads, runs as {r['precision']}"
+                  f"{r['threads']} threads, OMP_WAIT_POLICY {env['OMP_WAIT_POLICY']}, runs as {r['precision']}"
                   + (f"\n  {r['note']}" if r["note"] else ""))
             print(f"  wall  median {r['median_s']:.3f} s, best {min(r['times_s']):.3f} s (runs: {runs})")
             print(f"  CPU   median {r['median_cpu_s']:.2f} s per run (all threads; "

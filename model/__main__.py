@@ -70,6 +70,8 @@ def run(args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .threads import passive_openmp_waits
+    passive_openmp_waits()   # before torch loads
     args = build_parser().parse_args(argv)
     try:
         run(args)

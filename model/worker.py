@@ -200,6 +200,8 @@ def _protocol_stream() -> TextIO:
 
 
 def main() -> int:
+    from .threads import passive_openmp_waits
+    passive_openmp_waits()   # before torch loads
     proto = _protocol_stream()
 
     def send(obj: dict) -> None:
