@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runtime-dir", default=None, metavar="DIR",
                    help="the managed runtime's folder (default: the add-on's user folder)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps")
+    p.add_argument("--precision", default="exact", metavar="exact|fast",
+                   help="exact (fp32, default) or fast: bf16 on CPUs with AMX / AVX-512-BF16, fp16 "
+                        "on CUDA and MPS; runs exact, with a note, where the hardware lacks it")
     p.add_argument("--allow-network", action="store_true", help="allow downloading hub weights")
     p.add_argument("--mesh-step", type=_number, default=None,
                    help="mesh vertex every N pixels (default: the finest step under 0.6 M vertices)")
@@ -159,9 +162,10 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     camera = validate.load_camera_json(args.camera) if args.camera else None
     options = ReconstructOptions(
         weights=args.weights, resolution_level=args.resolution_level, outputs=args.outputs,
-        python=args.python, device=args.device, allow_network=args.allow_network,
-        mesh_step=args.mesh_step, points_step=args.points_step, max_stretch=args.max_stretch,
-        exact_rig=args.exact_rig, runtime_dir=args.runtime_dir, align=args.align, scale=args.scale)
+        python=args.python, device=args.device, precision=args.precision,
+        allow_network=args.allow_network, mesh_step=args.mesh_step, points_step=args.points_step,
+        max_stretch=args.max_stretch, exact_rig=args.exact_rig, runtime_dir=args.runtime_dir,
+        align=args.align, scale=args.scale)
     outputs = options.outputs
     from_prediction = None
     if args.from_prediction:
@@ -227,6 +231,8 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         note = reconstruct.demo_note(made)
         if note:  # shown even with --quiet: the result is not what a real checkpoint gives
             sys.stderr.write(f"unik3d: NOTE: {note}\n")
+        if made.get("rig") is not None and made["rig"].get("unik3d_precision_note"):
+            sys.stderr.write(f"unik3d: NOTE: {made['rig']['unik3d_precision_note']}\n")
         summary = []
         if "mesh" in made:
             summary.append(f"mesh {len(made['mesh'].data.vertices):,} vertices")

@@ -94,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runtime-dir", metavar="DIR",
                    help="the managed runtime's folder (default: the add-on's user folder)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", default="exact", choices=("exact", "fast"),
+                   help="exact (fp32, default) or fast (bf16 / fp16 where the hardware has it)")
     p.add_argument("--outputs", default="mesh,points,camera")
     p.add_argument("--max-vertices", type=int, default=None, help="grid size per frame")
     p.add_argument("--cache", help="cache folder (default <folder of -o>/<video name>_unik3d)")
@@ -234,7 +236,7 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
         summary = reconstruct_video(
             str(video), frames, step=args.step, cache_dir=cache, lens_frames=lens_frames,
             python=args.python or _runtime_python(args.runtime_dir), weights=args.weights,
-            device=args.device, scene=scene,
+            device=args.device, scene=scene, precision=args.precision,
             blend_dir=None, on_progress=_progress(start), resolution_level=args.resolution_level,
             lock_lens=args.lock_lens, lens_samples=args.lens_samples, outputs=outputs,
             max_vertices=args.max_vertices or DEFAULT_MAX_VERTICES, along_camera=args.along_camera,
@@ -261,6 +263,8 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
     if (job.last_reply or {}).get("demo"):
         from .reconstruct import DEMO_NOTE
         print(f"unik3d video: NOTE: {DEMO_NOTE}", file=sys.stderr)
+    if (job.last_reply or {}).get("precision_note"):
+        print(f"unik3d video: NOTE: {job.last_reply['precision_note']}", file=sys.stderr)
     if interrupted:
         print("unik3d video: interrupted; run the same command again to resume", file=sys.stderr)
         return 130

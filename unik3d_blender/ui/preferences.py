@@ -43,6 +43,11 @@ TORCH_CHOICES = (
     ("cpu", "CPU", "The CPU build of torch (smallest download)"),
     ("cuda", "CUDA", "A CUDA build of torch for NVIDIA GPUs"),
 )
+PRECISIONS = (
+    ("exact", "Exact", "Full fp32 precision on every device (the reference numbers)"),
+    ("fast", "Fast", "bf16 on CPUs with AMX / AVX-512-BF16, fp16 on CUDA and Metal; slightly "
+                     "different numbers. Runs exact, with a note, where the hardware lacks it"),
+)
 MODEL_SOURCES = (
     ("DEFAULT", "Bundled", "The demo model shipped inside the add-on (model/weights_demo), when present"),
     ("HUB", "Hugging Face", "Official UniK3D weights, downloaded once into this add-on's user folder"),
@@ -64,6 +69,7 @@ DEFAULTS: dict[str, Any] = {
     "runtime_mode": "MANAGED",
     "runtime_torch": "auto",
     "device": "cpu",
+    "precision": "exact",
     "resolution_level": 9,
     "align": "AUTO",
 }
@@ -141,8 +147,8 @@ def get_settings(context=None) -> dict[str, Any]:
     """The preferences as a plain dict; the defaults when the add-on isn't enabled.
 
     Keys: model_source, hub_variant, local_weights (absolute or ""), python (resolved; "" when
-    none is usable), runtime_mode, runtime_torch, runtime_dir, device, resolution_level,
-    online_access, weights_dir.
+    none is usable), runtime_mode, runtime_torch, runtime_dir, device, precision,
+    resolution_level, online_access, weights_dir.
     """
     values = dict(DEFAULTS)
     prefs = None
@@ -213,6 +219,7 @@ class UNIK3D_AddonPreferences(AddonPreferences):
     runtime_mode: EnumProperty(name="Runtime", items=RUNTIME_MODES, default=DEFAULTS["runtime_mode"])
     runtime_torch: EnumProperty(name="Torch Build", items=TORCH_CHOICES, default=DEFAULTS["runtime_torch"])
     device: EnumProperty(name="Device", items=DEVICES, default=DEFAULTS["device"])
+    precision: EnumProperty(name="Precision", items=PRECISIONS, default=DEFAULTS["precision"])
     resolution_level: IntProperty(
         name="Resolution Level", min=0, max=9, default=DEFAULTS["resolution_level"],
         description="Network input size: 0 is the smallest and fastest, 9 the most detailed")
@@ -259,6 +266,7 @@ class UNIK3D_AddonPreferences(AddonPreferences):
         if self.worker_status:
             box.label(text=self.worker_status, icon='INFO')
         box.prop(self, "device")
+        box.prop(self, "precision")
         box.prop(self, "resolution_level")
         layout.prop(self, "align")
 
