@@ -96,7 +96,8 @@ def run(root: str) -> dict:
     world = bpy.data.worlds.new("black")
     scene.world = world
     world.color = (0, 0, 0)
-    if getattr(world, "use_nodes", False) and world.node_tree and "Background" in world.node_tree.nodes:
+    # A new world has a node tree in 5.0 (use_nodes is deprecated there), none before it.
+    if world.node_tree is not None and "Background" in world.node_tree.nodes:
         world.node_tree.nodes["Background"].inputs["Color"].default_value = (0, 0, 0, 1)
     mat = bpy.data.materials.new("glow")
     if bpy.app.version < (5, 0, 0):       # new materials need nodes switched on before 5.0
