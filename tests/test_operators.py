@@ -154,7 +154,8 @@ def test_settings_defaults_without_the_addon(bpy_fresh, monkeypatch) -> None:
     s = preferences.get_settings()
     assert {k: s[k] for k in preferences.DEFAULTS if k != "python"} == {
         "model_source": "DEFAULT", "hub_variant": "vits", "local_weights": "", "device": "cpu",
-        "resolution_level": 9, "runtime_mode": "MANAGED", "runtime_torch": "auto", "align": "AUTO"}
+        "resolution_level": 9, "runtime_mode": "MANAGED", "runtime_torch": "auto", "align": "AUTO",
+        "precision": "exact"}
     # In the bpy module the interpreter running Blender is a normal Python: it is the default.
     assert s["python"] == sys.executable
     assert s["online_access"] is False
