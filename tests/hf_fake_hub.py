@@ -59,22 +59,21 @@ class FakeHub:
                 self.end_headers()
                 return data
 
+            def _not_found(self) -> None:
+                self.send_response(404)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+
             def do_HEAD(self):
                 path = self._file()
                 if path is None:
-                    self.send_response(404)
-                    self.send_header("Content-Length", "0")
-                    self.end_headers()
-                    return
+                    return self._not_found()
                 self._headers(path, path.stat().st_size)
 
             def do_GET(self):
                 path = self._file()
                 if path is None:
-                    self.send_response(404)
-                    self.send_header("Content-Length", "0")
-                    self.end_headers()
-                    return
+                    return self._not_found()
                 size = path.stat().st_size
                 start = 0
                 header = self.headers.get("Range")

@@ -66,14 +66,7 @@ class ReconstructJob:
                  scene: bpy.types.Scene | None = None, progress: Progress | None = None,
                  prediction: Prediction | str | os.PathLike | None = None,
                  options: ReconstructOptions | None = None, **option_fields: Any) -> None:
-        opts = ReconstructOptions.make(options, **option_fields)
-        self.options = opts
-        self.outputs, self.exact_rig, self.ray_map_dir = opts.outputs, opts.exact_rig, opts.ray_map_dir
-        self.resolution_level = opts.resolution_level
-        self.mesh_step, self.points_step = opts.mesh_step, opts.points_step
-        self.max_stretch, self.device, self.allow_network = opts.max_stretch, opts.device, opts.allow_network
-        self.precision = opts.precision
-        self.weights, self.worker_root, self.keep_prediction = opts.weights, opts.worker_root, opts.keep_prediction
+        self.options = opts = ReconstructOptions.make(options, **option_fields)
         self.progress = progress or (lambda stage, fraction: None)
         self.scene = scene
         self.datablock: bpy.types.Image | None = None
@@ -142,7 +135,7 @@ class ReconstructJob:
             np.save(rays_arg, rays)
         out = os.path.join(self.tmpdir, "prediction.npz")
         return {"cmd": "predict", "image": image_arg, "camera": self.camera_dict, "rays": rays_arg,
-                "resolution_level": self.resolution_level, "out": out,
+                "resolution_level": self.options.resolution_level, "out": out,
                 "decoded": os.path.join(self.tmpdir, "decoded.npy"),
                 "display": os.path.join(self.tmpdir, "display.jpg")}
 
@@ -177,8 +170,8 @@ class ReconstructJob:
                 image_file = self.image_path
             elif display is not None and display == self.request.get("display") and os.path.isfile(display):
                 image_file = display
-            self.prebuilt = prebuild(pixels, self.name, self.outputs, mesh_step=self.mesh_step,
-                                     points_step=self.points_step, pack_image=not reuse,
+            self.prebuilt = prebuild(pixels, self.name, self.options.outputs, mesh_step=self.options.mesh_step,
+                                     points_step=self.options.points_step, pack_image=not reuse,
                                      image_file=image_file)
         except Exception as exc:   # noqa: BLE001  (any failure just means no head start)
             self.prebuild_error = f"{type(exc).__name__}: {exc}"
@@ -196,12 +189,10 @@ class ReconstructJob:
             if self.prediction is None:
                 self._set_progress("worker", 0.0)
                 t = time.perf_counter()
-                self.worker = worker_client.get_worker(self.python, self.worker_root)
+                self.worker = worker_client.get_worker(self.python, self.options.worker_root)
                 self.request = self._prepare_request()
                 self._set_progress("load", 0.0)
-                self.load_reply = self.worker.ensure_loaded(self.weights, self.device, self.allow_network,
-                                                            on_event=self._on_event,
-                                                            precision=self.precision)
+                self.load_reply = self.worker.ensure_loaded(**self._load_args(), on_event=self._on_event)
                 self.timings["load"] = time.perf_counter() - t
                 t = time.perf_counter()
                 reply = self.worker.request(self.request, on_event=self._on_event)
@@ -224,9 +215,9 @@ class ReconstructJob:
         try:
             self._set_progress("worker", 0.0)
             self.request = self._prepare_request()
-            worker = worker_client.live_worker(self.python, self.worker_root)
+            worker = worker_client.live_worker(self.python, self.options.worker_root)
             if worker is None:
-                self.worker = worker_client.Worker(self.python, self.worker_root)
+                self.worker = worker_client.Worker(self.python, self.options.worker_root)
                 self.worker.launch()
                 self._pending_id = self.worker.submit({"cmd": "hello"})
                 self._phase = "hello"
@@ -240,13 +231,18 @@ class ReconstructJob:
             self._cleanup()
             raise
 
+    def _load_args(self) -> dict[str, Any]:
+        """What the worker must have loaded for this job (its load request's fields)."""
+        o = self.options
+        return {"weights": o.weights, "device": o.device, "allow_network": o.allow_network,
+                "precision": o.precision}
+
     def _after_hello(self) -> None:
-        if self.worker.is_loaded(self.weights, self.device, self.allow_network, self.precision):
+        if self.worker.is_loaded(**self._load_args()):
             self.load_reply = self.worker.load_reply
             self._submit_predict()
         else:
-            self._pending_id = self.worker.submit_load(self.weights, self.device, self.allow_network,
-                                                       self.precision)
+            self._pending_id = self.worker.submit_load(**self._load_args())
             self._phase = "load"
             self.state = "loading"
             self._set_progress("load", 0.0)
@@ -320,8 +316,8 @@ class ReconstructJob:
         self.predict_reply = reply
         path = reply.get("out") or self.request["out"]
         self.prediction = Prediction.load(path)
-        if self.keep_prediction:
-            shutil.copyfile(path, self.keep_prediction)
+        if self.options.keep_prediction:
+            shutil.copyfile(path, self.options.keep_prediction)
 
     def finish(self) -> dict[str, bpy.types.ID]:
         """Build the objects (main thread) once the state is "ready"."""
@@ -331,7 +327,7 @@ class ReconstructJob:
             t = time.perf_counter()
             meta = {
                 "source": self.image_path or (self.datablock.name if self.datablock else None),
-                "resolution_level": self.resolution_level,
+                "resolution_level": self.options.resolution_level,
                 "weights": (self.load_reply or {}).get("weights"),
                 "arch": (self.load_reply or {}).get("arch"),
                 "demo_weights": (self.load_reply or {}).get("demo"),
@@ -340,12 +336,12 @@ class ReconstructJob:
                 "precision_note": (self.load_reply or {}).get("note"),
                 "model_seconds": (self.predict_reply or {}).get("seconds"),
             }
+            o = self.options
             result = build.build_from_prediction(
-                self.prediction, self.name, self.outputs, scene=self.scene, mesh_step=self.mesh_step,
-                points_step=self.points_step, max_stretch=self.max_stretch, image=self._reusable_image(),
-                progress=self.progress, metadata=meta, exact_rig=self.exact_rig,
-                ray_map_dir=self.ray_map_dir, prebuilt=self.prebuilt, align=self.options.align,
-                scale=self.options.scale)
+                self.prediction, self.name, o.outputs, scene=self.scene, mesh_step=o.mesh_step,
+                points_step=o.points_step, max_stretch=o.max_stretch, image=self._reusable_image(),
+                progress=self.progress, metadata=meta, exact_rig=o.exact_rig, ray_map_dir=o.ray_map_dir,
+                prebuilt=self.prebuilt, align=o.align, scale=o.scale)
             self.prebuilt = None   # owned (used or removed) by the build, also when it failed
             self.timings["build"] = time.perf_counter() - t
             self.timings["total"] = time.perf_counter() - self._t0

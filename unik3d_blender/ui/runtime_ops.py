@@ -120,12 +120,19 @@ class UNIK3D_OT_runtime_install(Operator):
         worker_client.shutdown_all()
         return InstallJob(folder, torch=settings["runtime_torch"], online=bool(bpy.app.online_access))
 
-    def execute(self, context):
+    def _start(self, context):
+        """The started install, or None after reporting why it could not start."""
         try:
             job = self._job(context)
             job.start()
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
+            return None
+        return job
+
+    def execute(self, context):
+        job = self._start(context)
+        if job is None:
             return {'CANCELLED'}
         if job.wait() != "done":
             self.report({'ERROR'}, job.error or "UniK3D runtime install failed")
@@ -136,11 +143,8 @@ class UNIK3D_OT_runtime_install(Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
-        try:
-            job = self._job(context)
-            job.start()
-        except AddonError as exc:
-            self.report({'ERROR'}, str(exc))
+        job = self._start(context)
+        if job is None:
             return {'CANCELLED'}
         self._install = job
         _RUNNING["job"] = job
