@@ -30,6 +30,7 @@ class NoBlender(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, NoBlender())
 import numpy as np
 from unik3d_blender import camera_fit, camera_json, lens, prediction, ray_grid
+from unik3d_blender.video import attrs, fuse, grid, pc2, solve_scale, stabilise
 
 props = {"type": "PANO", "panorama_type": "FISHEYE_EQUISOLID", "sensor_fit": "AUTO",
          "sensor_width": 36.0, "sensor_height": 24.0, "fisheye_fov": 3.0, "fisheye_lens": 10.5,
@@ -44,9 +45,15 @@ full = ray_grid.upsample_rays(net, (0, 0, 0, 0), 48, 64)
 pred = prediction.Prediction.from_rays(full, np.ones((48, 64)), net_rays=net, paddings=(0, 0, 0, 0))
 pred.save(sys.argv[1])
 back = prediction.Prediction.load(sys.argv[1])
+# The shot maths: two views of the same points fuse into the same voxels.
+fusion = fuse.VoxelFusion(0.5)
+pts = np.random.default_rng(0).uniform(-2, 2, (100, 3))
+fusion.add(pts)
+fusion.add(pts + 1e-3)
 print("RESULT " + json.dumps({
     "grid": list(u.shape), "kind": fit.kind, "residual": fit.residual_deg, "json": doc["name"],
     "err": err, "pads": list(back.paddings), "net": list(back.net_rays.shape),
+    "fused_views": int(fusion.result().views.max()),
     "blocked": [m for m in ("bpy", "mathutils", "torch") if m in sys.modules]}))
 """
 
@@ -62,6 +69,7 @@ def test_numpy_only_modules_work_where_bpy_cannot_be_imported(tmp_path):
     assert out["kind"] == "FISHEYE_EQUISOLID" and out["residual"] < 1e-3
     assert out["json"] in ("Fisheye624", "MEI") and out["err"] < 0.5
     assert out["pads"] == [0, 0, 0, 0] and out["net"] == [12, 16, 3]
+    assert out["fused_views"] == 2
     assert out["blocked"] == []
 
 

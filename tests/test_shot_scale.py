@@ -260,7 +260,8 @@ def test_cli_reconstructs_along_the_solved_camera_and_scales_the_solve(bpy_fresh
     solver_camera(scene, clip)
     tracked = tmp_path / "tracked.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(tracked))
-    monkeypatch.setattr(uvideo, "_default_runner", lambda *a: truth_runner(truth))
+    from unik3d_blender.video import reconstruct as video_reconstruct
+    monkeypatch.setattr(video_reconstruct, "_default_runner", lambda *a: truth_runner(truth))
     out = tmp_path / "shot.blend"
     rc = video_cli.main([str(movie), "--open", str(tracked), "--along-camera", "Solved",
                          "--scale-solve", clip.name, "--cache", str(tmp_path / "c"), "-o", str(out)])

@@ -115,7 +115,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
         layout.prop(self, "stabilise")
 
     def _job(self, context):
-        from . import _model_key, make_strip_job
+        from .reconstruct import make_strip_job, model_key
         settings = _settings(context)
         level = self.resolution_level if self.resolution_level >= 0 else settings["resolution_level"]
         outputs = tuple(o for o, on in (("mesh", self.use_mesh), ("points", self.use_points),
@@ -128,7 +128,7 @@ class UNIK3D_OT_reconstruct_strip(Operator):
                              resolution_level=level, outputs=outputs, lock_lens=self.lock_lens,
                              lens_samples=self.lens_samples, cache_dir=self.cache_dir or None,
                              max_vertices=int(self.density),
-                             model_key=_model_key(settings["weights"]),
+                             model_key=model_key(settings["weights"]),
                              along_camera=self.along_camera or None, stabilise=self.stabilise)
         return job, settings
 
