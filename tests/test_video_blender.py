@@ -291,6 +291,17 @@ def test_chunked_runs_combine_into_the_single_run(bpy_fresh, clip, tmp_path):
     meta = shot.combine(chunks)
     combined = meta.with_suffix(".pc2").read_bytes()
     assert combined == Path(single["cache"]).read_bytes()
+    # The colour and confidence records join too (fusing the combined shot reads them).
+    assert (meta.with_suffix(".attrs").read_bytes()
+            == Path(single["cache"]).with_suffix(".attrs").read_bytes())
+    # A chunk made before records existed: its frames get neutral records, the rest stay.
+    first = sorted(chunks.glob("frames_*.attrs"))[0]
+    kept = sorted(chunks.glob("frames_*.attrs"))[1].read_bytes()
+    first.unlink()
+    from unik3d_blender.video import attrs
+    records = attrs.read(shot.combine(chunks).with_suffix(".attrs"), Grid(64, 48, 1).n_vertices)
+    assert len(records) == 8 and np.isnan(records["confidence"][:4].astype(np.float32)).all()
+    assert (records["rgb"][:4] == 128).all() and records[4:].tobytes() == kept
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     objects = shot.build_from_cache(meta, scene)

@@ -61,3 +61,30 @@ def read(path: str | os.PathLike, n_vertices: int) -> np.ndarray | None:
     if samples == 0:
         return np.zeros(0, dtype)
     return np.memmap(path, dtype=dtype, mode="r", shape=(samples,))
+
+
+def concatenate(parts: list[str | os.PathLike], out: str | os.PathLike, n_vertices: int,
+                samples: list[int]) -> bool:
+    """Join the chunks' records (`parts`: their PC2 paths, `samples`: frames each holds) into the
+    records beside `out` (a PC2 path). A chunk without records, or with fewer than its frames,
+    gets NaN-confidence grey records for what it lacks, so the frames stay aligned; False (and no
+    file) when no chunk has any."""
+    dtype = record_dtype(n_vertices)
+    found = [read(path_for(p), n_vertices) for p in parts]
+    target = path_for(out)
+    if all(f is None for f in found):
+        target.unlink(missing_ok=True)
+        return False
+    blank = np.zeros(1, dtype)
+    blank["rgb"] = 128
+    blank["confidence"] = np.nan
+    tmp = target.with_name(target.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        for records, count in zip(found, samples):
+            have = 0 if records is None else min(len(records), count)
+            if have:
+                fh.write(np.ascontiguousarray(records[:have]).tobytes())
+            for _ in range(count - have):
+                fh.write(blank.tobytes())
+    os.replace(tmp, target)
+    return True

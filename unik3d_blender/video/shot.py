@@ -503,6 +503,9 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
         parts.append(path.with_suffix(".pc2"))
     out_pc2 = cache_dir / f"{out_tag}.pc2"
     pc2.concatenate(parts, out_pc2, timeline[0], base["settings"]["step"])
+    # Colours and confidence too: fusing or stabilising the combined shot needs them.
+    attrs.concatenate(parts, out_pc2, Grid(*base["grid"]).n_vertices,
+                      [len(m["records"]) for _, m in metas])
     settings = dict(base["settings"], video_frames=frames, timeline=timeline)
     lenses = [m.get("lens") for _, m in metas if m.get("lens")]
     meta = dict(base, settings=settings, lens=lenses[0] if lenses else None,
