@@ -32,21 +32,13 @@ sys.path.insert(0, str(ROOT))
 
 def _shot(tmp: Path, truth, frames: int):
     import bpy
-    from mathutils import Matrix
     from synth.moving_set import truth_runner
-    from tests.test_video import make_clip
+    from synth.tracked_shot import keyed_camera, make_clip
     from unik3d_blender import video as uvideo
 
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    cam = bpy.data.objects.new("Tracked", bpy.data.cameras.new("Tracked"))
-    scene.collection.objects.link(cam)
-    cam.rotation_mode = "QUATERNION"
-    for v in range(1, frames + 1):
-        loc, rot, _ = Matrix(truth.camera_matrix(v).tolist()).decompose()
-        cam.location, cam.rotation_quaternion = loc, rot
-        cam.keyframe_insert("location", frame=v)
-        cam.keyframe_insert("rotation_quaternion", frame=v)
+    keyed_camera(scene, truth)
     movie = make_clip(tmp / "plate.mkv", n=frames, w=truth.width, h=truth.height)
     return uvideo.reconstruct_video(str(movie), None, n_frames=frames, cache_dir=tmp / "cache",
                                     runner=truth_runner(truth), scene=scene,

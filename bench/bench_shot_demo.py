@@ -26,19 +26,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _keyed_camera(scene, truth):
-    import bpy
-    from mathutils import Matrix
-    cam = bpy.data.objects.new("Tracked", bpy.data.cameras.new("Tracked"))
-    scene.collection.objects.link(cam)
-    cam.rotation_mode = "QUATERNION"
-    for v in range(1, truth.n + 1):
-        loc, rot, _ = Matrix(truth.camera_matrix(v).tolist()).decompose()
-        cam.location, cam.rotation_quaternion = loc, rot
-        cam.keyframe_insert("location", frame=v)
-        cam.keyframe_insert("rotation_quaternion", frame=v)
-
-
 def _scale_errors(truth, pc2_path, grid) -> np.ndarray:
     from unik3d_blender.video import pc2
     _, data = pc2.read(pc2_path)
@@ -53,7 +40,7 @@ def _scale_errors(truth, pc2_path, grid) -> np.ndarray:
 
 def _measure(name: str, truth, movie: str, tmp: Path, runner, level: int) -> None:
     import bpy
-    from tests.test_shot_scale import solved_clip, solver_camera
+    from synth.tracked_shot import keyed_camera, solved_clip, solver_camera
     from synth.moving_set import surface_distance
     from unik3d_blender import video as uvideo
     from unik3d_blender.errors import AddonError
@@ -63,7 +50,7 @@ def _measure(name: str, truth, movie: str, tmp: Path, runner, level: int) -> Non
 
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    _keyed_camera(scene, truth)
+    keyed_camera(scene, truth)
     summary = uvideo.reconstruct_video(movie, None, n_frames=truth.n, cache_dir=tmp / name,
                                        runner=runner, python=sys.executable, scene=scene,
                                        along_camera="Tracked", resolution_level=level,

@@ -13,10 +13,9 @@ import pytest
 pytest.importorskip("av")
 bpy = pytest.importorskip("bpy")
 
-from mathutils import Matrix  # noqa: E402
-
 from synth.moving_set import Truth, truth_runner  # noqa: E402
-from tests.test_video import make_clip  # noqa: E402
+from synth import tracked_shot  # noqa: E402
+from synth.tracked_shot import make_clip  # noqa: E402
 from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402
@@ -27,18 +26,7 @@ CAMERA_SCALE = 0.5  # a solve scaled with Set Scale carries its scale on the cam
 
 
 def keyed_camera(scene, truth: Truth, name: str = "Tracked"):
-    cam = bpy.data.objects.new(name, bpy.data.cameras.new(name))
-    scene.collection.objects.link(cam)
-    cam.rotation_mode = "QUATERNION"
-    for v in range(1, truth.n + 1):
-        m = Matrix(truth.camera_matrix(v).tolist())
-        loc, rot, _ = m.decompose()
-        cam.location, cam.rotation_quaternion = loc, rot
-        cam.scale = (CAMERA_SCALE,) * 3
-        t = v + START - 1
-        cam.keyframe_insert("location", frame=t)
-        cam.keyframe_insert("rotation_quaternion", frame=t)
-    return cam
+    return tracked_shot.keyed_camera(scene, truth, name, start=START, scale=CAMERA_SCALE)
 
 
 def world_vertices(obj, scene, t: int) -> np.ndarray:

@@ -16,7 +16,7 @@ cKDTree = pytest.importorskip("scipy.spatial").cKDTree
 
 from synth.moving_set import Truth, colour, surface_distance, truth_runner  # noqa: E402
 from tests.test_shot_along import START, keyed_camera  # noqa: E402
-from tests.test_video import make_clip  # noqa: E402
+from synth.tracked_shot import make_clip  # noqa: E402
 from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
 from unik3d_blender import compat  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402

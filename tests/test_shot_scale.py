@@ -9,8 +9,6 @@ are the exact distances (truth_runner), so the factor must come back within 2 %.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -18,69 +16,12 @@ pytest.importorskip("av")
 bpy = pytest.importorskip("bpy")
 
 from synth.moving_set import Truth, truth_runner  # noqa: E402
-from tests.test_video import make_clip  # noqa: E402
+from synth.tracked_shot import add_tracks, clip_context, make_clip, solved_clip, solver_camera  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402
 from unik3d_blender.video import clip_scale, solve_scale  # noqa: E402
 
 USER_SCALE = 0.37
-
-
-def _clip_context(clip):
-    win = bpy.context.window_manager.windows[0]
-    area = win.screen.areas[0]
-    area.type = "CLIP_EDITOR"
-    space = area.spaces.active
-    space.clip = clip
-    region = next(r for r in area.regions if r.type == "WINDOW")
-    return bpy.context.temp_override(window=win, area=area, region=region, space_data=space,
-                                     edit_movieclip=clip)
-
-
-def add_tracks(clip, truth: Truth, points: np.ndarray, prefix: str = "T") -> None:
-    tracking = clip.tracking
-    for j, point in enumerate(points):
-        track = None
-        for f in range(1, truth.n + 1):
-            xy, seen = truth.project(f, point[None])
-            if not seen[0]:
-                continue
-            co = (xy[0, 0] / truth.width, 1.0 - xy[0, 1] / truth.height)
-            if track is None:
-                track = tracking.tracks.new(name=f"{prefix}{j}", frame=f)
-                track.markers[0].co = co
-            else:
-                track.markers.insert_frame(f, co=co)
-
-
-def solved_clip(movie: Path, truth: Truth, solve: bool = True):
-    clip = bpy.data.movieclips.load(str(movie), check_existing=False)
-    cam = clip.tracking.camera
-    cam.sensor_width = 36.0
-    cam.focal_length = truth.f_px * 36.0 / truth.width
-    cam.k1 = cam.k2 = cam.k3 = 0.0
-    add_tracks(clip, truth, truth.track_points(40))
-    obj = clip.tracking.objects.active
-    obj.keyframe_a, obj.keyframe_b = 1, truth.n
-    clip.tracking.settings.use_keyframe_selection = False
-    if solve:
-        with _clip_context(clip):
-            assert bpy.ops.clip.solve_camera() == {"FINISHED"}
-        assert obj.reconstruction.is_valid and obj.reconstruction.average_error < 0.01
-    return clip
-
-
-def solver_camera(scene, clip, scale: float = USER_SCALE):
-    data = bpy.data.cameras.new("Solved")
-    cam = bpy.data.objects.new("Solved", data)
-    scene.collection.objects.link(cam)
-    con = cam.constraints.new("CAMERA_SOLVER")
-    con.use_active_clip = False
-    con.clip = clip
-    scene.camera = cam
-    cam.location = (0.3, -0.2, 0.1)
-    cam.scale = (scale, scale, scale)
-    return cam
 
 
 def world_centres(scene, cam, frames) -> np.ndarray:
@@ -101,7 +42,7 @@ def setup(bpy_fresh, tmp_path):
     movie = make_clip(tmp_path / "plate.mkv", n=truth.n)
     scene = bpy.context.scene
     clip = solved_clip(movie, truth)
-    cam = solver_camera(scene, clip)
+    cam = solver_camera(scene, clip, USER_SCALE)
     uvideo.reconstruct_video(str(movie), None, n_frames=truth.n, cache_dir=tmp_path / "cache",
                              runner=truth_runner(truth), scene=scene)
     return truth, movie, scene, clip, cam
@@ -183,7 +124,7 @@ def test_scale_solve_refuses_bad_input_and_changes_nothing(setup, tmp_path):
 def test_scale_solve_refuses_tracks_without_bundles_and_too_few_tracks(setup):
     truth, _, scene, clip, cam = setup
     # Tracks added after the solve have no bundle; with the solved ones deleted none has one.
-    with _clip_context(clip):
+    with clip_context(clip):
         for track in clip.tracking.tracks:
             track.select = True
         bpy.ops.clip.delete_track(confirm=False)
@@ -197,7 +138,7 @@ def test_scale_solve_refuses_too_few_tracks(bpy_fresh, tmp_path):
     movie = make_clip(tmp_path / "plate.mkv", n=truth.n)
     scene = bpy.context.scene
     clip = solved_clip(movie, truth)
-    solver_camera(scene, clip)
+    solver_camera(scene, clip, USER_SCALE)
     # Only three tracks keep markers that count (muted markers are not used).
     uvideo.reconstruct_video(str(movie), None, n_frames=truth.n, cache_dir=tmp_path / "c",
                              runner=truth_runner(truth), scene=scene)
@@ -233,7 +174,7 @@ def test_operator_scales_the_solve_and_reports_refusals(setup):
     ui.register()
     try:
         expected = clip_scale.scale_solve(clip, scene, apply=False)["factor"]
-        with _clip_context(clip):
+        with clip_context(clip):
             assert bpy.ops.unik3d.scale_solve.poll()
             assert bpy.ops.unik3d.scale_solve(measure_only=True) == {"FINISHED"}
             assert tuple(cam.scale) == pytest.approx((USER_SCALE,) * 3)
@@ -241,7 +182,7 @@ def test_operator_scales_the_solve_and_reports_refusals(setup):
         assert cam.scale[0] == pytest.approx(USER_SCALE * expected, rel=1e-5)
         before = _state(scene)
         cam.constraints[0].clip = None
-        with _clip_context(clip), pytest.raises(RuntimeError, match="follows its solve"):
+        with clip_context(clip), pytest.raises(RuntimeError, match="follows its solve"):
             bpy.ops.unik3d.scale_solve()
         assert _state(scene) == before
     finally:
@@ -257,7 +198,7 @@ def test_cli_reconstructs_along_the_solved_camera_and_scales_the_solve(bpy_fresh
     movie = make_clip(tmp_path / "plate.mkv", n=truth.n)
     scene = bpy.context.scene
     clip = solved_clip(movie, truth)
-    solver_camera(scene, clip)
+    solver_camera(scene, clip, USER_SCALE)
     tracked = tmp_path / "tracked.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(tracked))
     from unik3d_blender.video import reconstruct as video_reconstruct

@@ -15,7 +15,7 @@ bpy = pytest.importorskip("bpy")
 
 from synth.moving_set import Truth, truth_runner  # noqa: E402
 from tests.test_shot_along import START, keyed_camera, world_vertices  # noqa: E402
-from tests.test_video import make_clip  # noqa: E402
+from synth.tracked_shot import make_clip  # noqa: E402
 from tests.test_video_blender import _scene_counts, add_movie  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402

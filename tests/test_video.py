@@ -17,38 +17,7 @@ av = pytest.importorskip("av")
 
 from model import video  # noqa: E402
 from model.errors import UniK3DError  # noqa: E402
-
-
-def make_clip(path: Path, n: int = 8, w: int = 64, h: int = 48, codec: str = "ffv1",
-              fps: int = 24) -> Path:
-    """A clip whose frame k (1-based) has red 20·k, green 255−20·k and a blue left half."""
-    pix = {"ffv1": "bgr0", "png": "rgb24", "libx264": "yuv420p", "mpeg4": "yuv420p"}[codec]
-    container = av.open(str(path), "w")
-    stream = container.add_stream(codec, rate=fps)
-    stream.width, stream.height, stream.pix_fmt = w, h, pix
-    for k in range(1, n + 1):
-        img = frame_image(k, w, h)
-        for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-            container.mux(packet)
-    for packet in stream.encode():
-        container.mux(packet)
-    container.close()
-    return path
-
-
-def frame_image(k: int, w: int = 64, h: int = 48) -> np.ndarray:
-    img = np.zeros((h, w, 3), np.uint8)
-    img[..., 0] = min(255, 20 * k)
-    img[..., 1] = max(0, 255 - 20 * k)
-    img[:, : w // 2, 2] = 200
-    # A gradient so that geometry varies over the picture, not only between frames.
-    img[..., 2] += (np.arange(w, dtype=np.uint8) // 4)[None, :]
-    return img
-
-
-def frame_number(image: np.ndarray) -> int:
-    """Read back the frame number painted by `frame_image`."""
-    return int(round(float(np.mean(image[..., 0])) / 20.0))
+from synth.tracked_shot import frame_image, frame_number, make_clip  # noqa: E402,F401
 
 
 def pinhole_rays(w: int, h: int, f: float, cx: float | None = None, cy: float | None = None):

@@ -20,8 +20,9 @@ bpy = pytest.importorskip("bpy")
 
 from model import video as model_video  # noqa: E402
 from tests.frame_runner import threaded_runner  # noqa: E402
-from tests.test_video import FakePredictor, frame_image, make_clip  # noqa: E402
-from tests.test_video import frame_number as frame_number_of  # noqa: E402
+from synth.tracked_shot import frame_image, make_clip  # noqa: E402
+from synth.tracked_shot import frame_number as frame_number_of  # noqa: E402
+from tests.test_video import FakePredictor  # noqa: E402
 from unik3d_blender import video as uvideo  # noqa: E402
 from unik3d_blender.errors import AddonError  # noqa: E402
 from unik3d_blender.video import pc2, shot  # noqa: E402
