@@ -2,6 +2,7 @@
 
     python bench/bench_shot_cloud.py                  # 300 frames at 160x120, voxel 5 cm
     python bench/bench_shot_cloud.py --frames 300 --size 320x240 --voxel 0.02
+    python bench/bench_shot_cloud.py --mesh          # the fused mesh too (memory, accuracy)
 
 The clip is the analytic set of synth/moving_set.py seen along a slowly moving camera with exact
 predictions, written through the add-on's real path (worker npz → PC2 cache + colours/confidence
@@ -50,6 +51,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--voxel", type=float, default=0.05)
+    ap.add_argument("--mesh", action="store_true", help="also the fused mesh (its memory counts)")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     from scipy.spatial import cKDTree
@@ -73,7 +75,7 @@ def main() -> None:
             tracemalloc.start()
             t1 = time.perf_counter()
             out = shot_cloud.fuse_shot(summary["meta"], bpy.context.scene, every=every,
-                                       voxel=args.voxel)
+                                       voxel=args.voxel, mesh=args.mesh)
             dt = time.perf_counter() - t1
             _, peak = tracemalloc.get_traced_memory()
             tracemalloc.stop()
@@ -82,16 +84,29 @@ def main() -> None:
             all_points = frames * w * h * (3 * 4 + 3 + 2)
             print(f"every {every} ({frames:3d} frames fused): {out['voxels']:7d} voxels, "
                   f"{out['points']:7d} kept, peak {peak / 2**20:6.1f} MB (keeping every point: "
-                  f"{all_points / 2**20:6.1f} MB), {1000 * dt / frames:5.1f} ms/frame")
+                  f"{all_points / 2**20:6.1f} MB), {1000 * dt / frames:5.1f} ms/frame"
+                  + (f"; mesh {len(out['mesh'].data.polygons)} faces at {out['mesh_voxel']:.3f} m"
+                     if out["mesh"] is not None else ""))
             if every == 1:
                 pos = out["fused"].positions[out["kept"]]
                 acc = surface_distance(pos)
                 seen = np.concatenate([truth.world_points(v) for v in range(1, n + 1, 10)])
                 near, _ = cKDTree(pos).query(seen)
+                if out["mesh"] is not None:
+                    co = np.zeros(len(out["mesh"].data.vertices) * 3)
+                    out["mesh"].data.vertices.foreach_get("co", co)
+                    macc = surface_distance(co.reshape(-1, 3))
+                    mnear, _ = cKDTree(co.reshape(-1, 3)).query(seen)
+                    mv = out["mesh_voxel"]
+                    print(f"ground truth mesh: accuracy median {1000 * np.median(macc):.2f} mm, 95th pct "
+                          f"{1000 * np.percentile(macc, 95):.2f} mm; completeness within one mesh voxel "
+                          f"({100 * mv:.1f} cm): {100 * np.mean(mnear < mv):.1f} %")
                 print(f"ground truth: accuracy median {1000 * np.median(acc):.2f} mm, 95th pct "
                       f"{1000 * np.percentile(acc, 95):.2f} mm; completeness within "
                       f"{100 * args.voxel:.0f} cm: {100 * np.mean(near < args.voxel):.1f} %")
             bpy.data.objects.remove(out["object"])
+            if out["mesh"] is not None:
+                bpy.data.objects.remove(out["mesh"])
             del out
         growth = rows[-1][1] / rows[0][1] - 1
         print(f"peak memory {rows[0][0]} -> {rows[-1][0]} frames fused: {100 * growth:+.1f} % "

@@ -30,7 +30,7 @@ class NoBlender(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, NoBlender())
 import numpy as np
 from unik3d_blender import camera_fit, camera_json, lens, prediction, ray_grid
-from unik3d_blender.video import attrs, fuse, grid, pc2, solve_scale, stabilise
+from unik3d_blender.video import attrs, fuse, fuse_mesh, grid, pc2, solve_scale, stabilise
 
 props = {"type": "PANO", "panorama_type": "FISHEYE_EQUISOLID", "sensor_fit": "AUTO",
          "sensor_width": 36.0, "sensor_height": 24.0, "fisheye_fov": 3.0, "fisheye_lens": 10.5,
@@ -50,10 +50,12 @@ fusion = fuse.VoxelFusion(0.5)
 pts = np.random.default_rng(0).uniform(-2, 2, (100, 3))
 fusion.add(pts)
 fusion.add(pts + 1e-3)
+surface = fuse_mesh.SurfaceFusion(0.1)
+surface.add(np.zeros(3), np.array([[0.0, 0.0, 1.0]]), np.array([1.0]))
 print("RESULT " + json.dumps({
     "grid": list(u.shape), "kind": fit.kind, "residual": fit.residual_deg, "json": doc["name"],
     "err": err, "pads": list(back.paddings), "net": list(back.net_rays.shape),
-    "fused_views": int(fusion.result().views.max()),
+    "fused_views": int(fusion.result().views.max()), "band": surface.size,
     "blocked": [m for m in ("bpy", "mathutils", "torch") if m in sys.modules]}))
 """
 
@@ -70,6 +72,7 @@ def test_numpy_only_modules_work_where_bpy_cannot_be_imported(tmp_path):
     assert out["json"] in ("Fisheye624", "MEI") and out["err"] < 0.5
     assert out["pads"] == [0, 0, 0, 0] and out["net"] == [12, 16, 3]
     assert out["fused_views"] == 2
+    assert out["band"] == 7  # ± 3 voxels of 0.1 m along one ray through the surface's voxel
     assert out["blocked"] == []
 
 

@@ -3,7 +3,8 @@
 The shot is the analytic set (synth/moving_set.py) seen along a keyed camera, with exact predictions:
 the fused cloud must lie on the set (accuracy), cover what the fused frames saw (completeness),
 carry the set's colours, drop a box that moves through the set (agreement filter), and weigh
-colours by confidence (larger = less reliable).
+colours by confidence (larger = less reliable). The optional mesh of the fused surface must lie on
+the set too, cover it, face the cameras that saw it, and leave the moving box out.
 """
 from __future__ import annotations
 
@@ -89,6 +90,94 @@ def test_agreement_filter_drops_a_moving_box(bpy_fresh, tmp_path):
     assert np.mean(out["kept"][~off_set]) > 0.9
 
 
+def _mesh_world(obj) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) world, quads (F, 4)) of a mesh object."""
+    data = obj.data
+    co = np.zeros(len(data.vertices) * 3)
+    data.vertices.foreach_get("co", co)
+    m = np.array(obj.matrix_world)
+    verts = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+    loops = np.zeros(len(data.loops), np.int64)
+    data.loops.foreach_get("vertex_index", loops)
+    assert all(len(p.vertices) == 4 for p in data.polygons)
+    return verts, loops.reshape(-1, 4)
+
+
+def _near_an_edge(points: np.ndarray, r: float) -> np.ndarray:
+    """Points within r of two faces of the set (the room's and the boxes'): near an edge or a
+    corner, where a cell of the mesh spans both faces."""
+    from synth.moving_set import BOXES, ROOM
+    near = np.zeros(len(points), np.int64)
+    for lo, hi in (ROOM, *BOXES):
+        within = (points > lo - r) & (points < hi + r)
+        for axis in range(3):
+            others = np.delete(within, axis, axis=1).all(axis=1)
+            for plane in (lo[axis], hi[axis]):
+                near += others & (np.abs(points[:, axis] - plane) < r)
+    return near >= 2
+
+
+def test_fused_mesh_lies_on_the_set_covers_it_and_faces_the_cameras(bpy_fresh, tmp_path):
+    truth = Truth(n=8)
+    scene, summary = _shot(tmp_path, truth)
+    out = shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=VOXEL, mesh=True)
+    obj = out["mesh"]
+    assert obj.type == "MESH" and obj.name in summary["objects"]["collection"].objects
+    assert obj.data.materials[0] is not None
+    size = out["mesh_voxel"]  # from the rays' spacing: 64×48 rays over the room
+    verts, quads = _mesh_world(obj)
+    assert len(quads) > 500
+    # On the set: surface nets put each vertex on the zero level of the fused distance field,
+    # within a fraction of a voxel except where the set's boxes have edges and corners.
+    acc = surface_distance(verts)
+    assert np.median(acc) < 0.05 * size and np.percentile(acc, 95) < 0.5 * size
+    # Covers what the frames saw.
+    seen = np.concatenate([truth.world_points(v) for v in range(1, truth.n + 1, 2)])
+    near, _ = cKDTree(verts).query(seen)
+    assert np.mean(near < size) > 0.97
+    # Every face faces the free side: towards a camera of the path that could see it.
+    q = verts[quads]
+    normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
+    centres = np.array([truth.camera_matrix(v)[:3, 3] for v in range(1, truth.n + 1)])
+    facing = np.einsum("fk,cfk->cf", normal, centres[:, None] - q.mean(1)[None]) > 0
+    assert np.mean(facing.any(axis=0)) > 0.99
+    # The set's colours, more than two voxels away from the checker's edges (a finer mesh voxel:
+    # the checker's cells are 0.5 m, the default voxel here a third of that).
+    fine = shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=VOXEL, mesh=True,
+                                mesh_voxel=VOXEL)["mesh"]
+    verts, _ = _mesh_world(fine)
+    col = np.zeros(len(verts) * 4, np.float32)
+    fine.data.attributes["Color"].data.foreach_get("color", col)
+    inner = np.all(np.abs(verts * 2.0 % 1.0 - 0.5) < 0.5 - 2.0 * 2.5 * VOXEL, 1)
+    inner &= ~_near_an_edge(verts, 2.0 * VOXEL)  # where a cell spans two faces of a box
+    assert inner.sum() > 50
+    from unik3d_blender.materials import linear_to_srgb_u8
+    got = linear_to_srgb_u8(col.reshape(-1, 4)[inner, :3])
+    assert np.mean(np.all(np.abs(got.astype(int) - colour(verts[inner])) <= 2, 1)) > 0.95
+
+
+def test_fused_mesh_leaves_a_moving_box_out(bpy_fresh, tmp_path):
+    truth = Truth(n=8, mover=MOVER)
+    scene, summary = _shot(tmp_path, truth)
+    out = shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=VOXEL, mesh=True)
+    verts, _ = _mesh_world(out["mesh"])
+    assert len(verts) > 500
+    assert np.mean(surface_distance(verts) > 2 * out["mesh_voxel"]) < 0.01
+
+
+def test_fused_mesh_voxel_defaults_to_the_spacing_of_the_rays(bpy_fresh, tmp_path):
+    truth = Truth(n=4)
+    scene, summary = _shot(tmp_path, truth)
+    out = shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=0.001, mesh=True)
+    # The grid is the whole 64×48 picture: neighbouring points of frame 1 along its rows.
+    p = truth.prediction(1)["points"].astype(np.float64)
+    spacing = np.median(np.linalg.norm(p[:, 1:] - p[:, :-1], axis=2))
+    assert out["mesh_voxel"] == pytest.approx(shot_cloud.MESH_FOOTPRINTS * spacing, rel=0.05)
+    # Never finer than the cloud's voxel.
+    out2 = shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=0.5, mesh=True)
+    assert out2["mesh_voxel"] == 0.5
+
+
 def test_colour_is_weighted_by_confidence():
     f = fuse.VoxelFusion(0.1)
     pts = np.array([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05]])
@@ -103,12 +192,14 @@ def test_colour_is_weighted_by_confidence():
 @pytest.mark.parametrize("case,needle", [("every", "must be 1 or more"),
                                          ("voxel", "must be more than 0 m"),
                                          ("ply", "does not exist"),
+                                         ("mesh_voxel", "mesh voxel size 0.0 must be more than 0 m"),
                                          ("objects", "objects are not in this file")])
 def test_fuse_refuses_bad_input_with_nothing_made(bpy_fresh, tmp_path, case, needle):
     truth = Truth(n=3)
     scene, summary = _shot(tmp_path, truth)
     kwargs = {"every": {"every": 0}, "voxel": {"voxel": 0.0},
-              "ply": {"ply_path": tmp_path / "no" / "x.ply"}, "objects": {}}[case]
+              "ply": {"ply_path": tmp_path / "no" / "x.ply"}, "objects": {},
+              "mesh_voxel": {"mesh": True, "mesh_voxel": 0.0}}[case]
     if case == "objects":
         bpy.ops.wm.read_homefile(use_empty=True)
         scene = bpy.context.scene
@@ -131,6 +222,10 @@ def test_operator_fuses_the_active_shot(bpy_fresh, tmp_path):
         fused = [o for o in summary["objects"]["collection"].objects if o.get("unik3d_fused_voxel")]
         assert len(fused) == 1 and fused[0]["unik3d_fused_frames"] == 2
         assert (tmp_path / "op.ply").stat().st_size > 1000
+        assert bpy.ops.unik3d.fuse_shot(every=1, voxel=VOXEL, use_mesh=True) == {"FINISHED"}
+        meshes = [o for o in summary["objects"]["collection"].objects
+                  if o.get("unik3d_fused_voxel") and o.type == "MESH" and len(o.data.polygons)]
+        assert len(meshes) == 1 and meshes[0]["unik3d_fused_frames"] == 4
         with pytest.raises(RuntimeError, match="not a UniK3D shot"):
             bpy.ops.unik3d.fuse_shot(shot="Nope")
     finally:
@@ -165,12 +260,16 @@ for v in (1, 2, 3):
     cam.keyframe_insert("location", frame=v); cam.keyframe_insert("rotation_euler", frame=v)
 res = uv.reconstruct_strip(strip, scene, runner=truth_runner(truth), cache_dir=tmp + "/c",
                            along_camera="Tracked")
-out = shot_cloud.fuse_shot(res["meta"], scene, every=1, voxel=0.05, ply_path=tmp + "/f.ply")
+out = shot_cloud.fuse_shot(res["meta"], scene, every=1, voxel=0.05, ply_path=tmp + "/f.ply",
+                           mesh=True)
 obj = out["object"]
 assert obj.type == "MESH" and "UniK3D Points" in obj.modifiers, obj.type
 n = len(obj.data.vertices)
 pos = np.zeros(n * 3); obj.data.vertices.foreach_get("co", pos)
 assert n == out["points"] and np.median(surface_distance(pos.reshape(-1, 3))) < 1e-3
+surf = out["mesh"].data
+co = np.zeros(len(surf.vertices) * 3); surf.vertices.foreach_get("co", co)
+assert len(surf.polygons) > 100 and np.median(surface_distance(co.reshape(-1, 3))) < 0.01
 print("OK", bpy.app.version_string, n)
 '''
 

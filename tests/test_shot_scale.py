@@ -205,12 +205,17 @@ def test_cli_reconstructs_along_the_solved_camera_and_scales_the_solve(bpy_fresh
     monkeypatch.setattr(video_reconstruct, "_default_runner", lambda *a: truth_runner(truth))
     out = tmp_path / "shot.blend"
     rc = video_cli.main([str(movie), "--open", str(tracked), "--along-camera", "Solved",
-                         "--scale-solve", clip.name, "--cache", str(tmp_path / "c"), "-o", str(out)])
+                         "--scale-solve", clip.name, "--cache", str(tmp_path / "c"), "-o", str(out),
+                         "--fuse", "2", "--fuse-mesh", "--fuse-ply", str(tmp_path / "set.ply")])
     assert rc == 0 and out.exists()
+    assert (tmp_path / "set.ply").stat().st_size > 1000
     bpy.ops.wm.open_mainfile(filepath=str(out))
     scene = bpy.context.scene
     cam = bpy.data.objects["Solved"]
     rig = next(o for o in bpy.data.objects if o.get("unik3d_along_camera") == "Solved")
+    fused = sorted(o.type for o in bpy.data.objects if o.get("unik3d_fused_frames") == 6)
+    assert len(fused) == 2 and any(len(o.data.polygons) for o in bpy.data.objects
+                                   if o.get("unik3d_fused_frames") and o.type == "MESH")
     factor = cam["unik3d_solve_scale"]
     assert cam.scale[0] == pytest.approx(USER_SCALE * factor, rel=1e-5)
     # Measured again on the saved file, the solve is metric, and the rig rides with the camera.

@@ -3,8 +3,10 @@
     python -m unik3d_blender VIDEO --frames A-B [--step S] [--lock-lens] [--lens-frames A-B]
         [--weights W] [--resolution-level L] [--python P] [--cache DIR]
         [--open TRACKED.blend --along-camera NAME --scale-solve CLIP]
-        [--stabilise off|scale|scale+lens] -o SHOT.blend
-    python -m unik3d_blender --combine CACHE_DIR -o SHOT.blend
+        [--stabilise off|scale|scale+lens]
+        [--fuse EVERY [--fuse-voxel M] [--fuse-ply F.ply] [--fuse-mesh [--fuse-mesh-voxel M]]]
+        -o SHOT.blend
+    python -m unik3d_blender --combine CACHE_DIR [--fuse EVERY ...] -o SHOT.blend
 
 Frame N is the N-th frame of the video (1-based, as Blender numbers a strip placed at frame 1)
 and the animation is keyed on the same frame numbers. The cache folder defaults to
@@ -110,8 +112,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stabilise", default="off", choices=("off", "scale", "scale+lens"),
                    help="scale: align each frame's distance scale to its neighbours; scale+lens: "
                         "also smooth the per-frame lens")
+    p.add_argument("--fuse", type=int, metavar="EVERY", default=None,
+                   help="then fuse every EVERY-th frame into one world-space cloud (Fuse Shot)")
+    p.add_argument("--fuse-voxel", type=float, default=None, metavar="M",
+                   help="the fused cloud's voxel in metres (default 0.02)")
+    p.add_argument("--fuse-ply", metavar="PLY", help="also write the fused cloud here")
+    p.add_argument("--fuse-mesh", action="store_true",
+                   help="also a mesh of the fused surface (a static set)")
+    p.add_argument("--fuse-mesh-voxel", type=float, default=None, metavar="M",
+                   help="the mesh's voxel in metres (default: from the spacing of the rays)")
     p.add_argument("-o", "--output", required=True, help="the .blend to write")
     return p
+
+
+def _check_fuse(args) -> str | None:
+    """What is wrong with the fuse options (before anything runs), or None."""
+    used = [name for name, value in (("--fuse-voxel", args.fuse_voxel), ("--fuse-ply", args.fuse_ply),
+                                     ("--fuse-mesh", args.fuse_mesh or None),
+                                     ("--fuse-mesh-voxel", args.fuse_mesh_voxel)) if value is not None]
+    if args.fuse is None:
+        return f"{used[0]} needs --fuse EVERY" if used else None
+    if args.fuse < 1:
+        return f"--fuse {args.fuse}: must be 1 or more"
+    for name, value in (("--fuse-voxel", args.fuse_voxel), ("--fuse-mesh-voxel", args.fuse_mesh_voxel)):
+        if value is not None and not value > 0:
+            return f"{name} {value}: must be more than 0 m"
+    if args.fuse_ply:
+        folder = os.path.dirname(os.path.abspath(args.fuse_ply))
+        if not os.path.isdir(folder):
+            return f"--fuse-ply {args.fuse_ply}: folder {folder} does not exist"
+    return None
+
+
+def _fuse(args, meta_path, scene) -> None:
+    from .video import shot_cloud
+    out = shot_cloud.fuse_shot(meta_path, scene, every=args.fuse,
+                               voxel=args.fuse_voxel or shot_cloud.DEFAULT_VOXEL,
+                               ply_path=args.fuse_ply, mesh=args.fuse_mesh,
+                               mesh_voxel=args.fuse_mesh_voxel)
+    mesh = (f", a mesh of {len(out['mesh'].data.polygons)} faces at {out['mesh_voxel']:.3f} m"
+            if out["mesh"] is not None else "")
+    print(f"unik3d video: fused {out['frames']} frames into {out['points']} points "
+          f"({out['dropped']} voxels dropped as inconsistent){mesh}"
+          + (f"; {out['ply']}" if out["ply"] else ""), file=sys.stderr)
 
 
 def _fail(message: str) -> int:
@@ -177,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"--outputs {args.outputs!r}: choose from mesh, points, camera")
     if args.step < 1:
         return _fail(f"--step {args.step}: must be 1 or more")
+    problem = _check_fuse(args)
+    if problem:
+        return _fail(problem)
     try:
         import bpy
     except ImportError:
@@ -254,6 +300,8 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
         from .video.clip_scale import scale_solve
         print(f"unik3d video: {scale_solve(clip, scene, summary['meta'])['message']}",
               file=sys.stderr)
+    if args.fuse and not interrupted:
+        _fuse(args, summary["meta"], scene)
     fps = (job.last_reply or {}).get("video", {}).get("fps") or job.source.fps
     _setup_scene(scene, objects, job.timeline[0], job.timeline[-1], job.grid.width, job.grid.height,
                  fps, str(video))
@@ -284,6 +332,8 @@ def _combine(args, out: Path, outputs: tuple[str, ...]) -> int:
     s = meta["settings"]
     w, h, _ = meta["grid"]
     video = s["video"] if isinstance(s["video"], str) else None
+    if args.fuse:
+        _fuse(args, meta_path, scene)
     _setup_scene(scene, objects, s["timeline"][0], s["timeline"][-1], w, h, meta.get("fps") or 0.0,
                  video)
     _save(out)

@@ -68,12 +68,20 @@ def projection(local: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndar
     return fit[0]
 
 
-def _pack(index: np.ndarray) -> np.ndarray:
+def voxel_keys(index: np.ndarray) -> np.ndarray:
+    """One sortable int64 per integer voxel index (N, 3); AddonError outside ±2^20 voxels."""
     if index.size and (index.min() < -_HALF or index.max() >= _HALF):
         raise AddonError("fuse: the shot spans more than 2^21 voxels along an axis; use a larger "
                          "voxel size")
     u = (index + _HALF).astype(np.int64)
     return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+def voxel_index(keys: np.ndarray) -> np.ndarray:
+    """The integer voxel indices (N, 3) of `voxel_keys`."""
+    mask = (1 << _BITS) - 1
+    keys = np.asarray(keys, np.int64)
+    return np.stack([(keys >> (2 * _BITS)) & mask, (keys >> _BITS) & mask, keys & mask], 1) - _HALF
 
 
 @dataclass
@@ -132,7 +140,7 @@ class VoxelFusion:
             col = np.asarray(srgb, np.float64)[ok]
         w = weights_from_confidence(None if confidence is None else np.asarray(confidence)[ok],
                                     len(world))
-        keys = _pack(np.floor(world / self.voxel).astype(np.int64))
+        keys = voxel_keys(np.floor(world / self.voxel).astype(np.int64))
         uniq, inv = np.unique(keys, return_inverse=True)
         m = len(uniq)
 

@@ -4,7 +4,7 @@
 from pathlib import Path
 
 import bpy
-from bpy.props import FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
 from bpy.types import Operator
 
 from ..errors import AddonError
@@ -36,6 +36,12 @@ class UNIK3D_OT_fuse_shot(Operator):
                          max=10.0, unit='LENGTH', description="Size of a fused point's cell")
     ply_path: StringProperty(name="PLY", subtype='FILE_PATH', default="",
                              description="Also write the cloud here (empty: no file)")
+    use_mesh: BoolProperty(name="Mesh", default=False,
+                           description="Also make a mesh of the fused surface (for a static set; "
+                                       "places the frames see through are carved away)")
+    mesh_voxel: FloatProperty(name="Mesh Voxel", default=0.0, min=0.0, max=10.0, unit='LENGTH',
+                              description="Cell of the mesh (0: from how far apart a frame's rays "
+                                          "land, never finer than the cloud's voxel)")
 
     @classmethod
     def poll(cls, context):
@@ -50,12 +56,15 @@ class UNIK3D_OT_fuse_shot(Operator):
         ply = bpy.path.abspath(self.ply_path) if self.ply_path else None
         try:
             out = shot_cloud.fuse_shot(meta, context.scene, every=self.every, voxel=self.voxel,
-                                       ply_path=ply)
+                                       ply_path=ply, mesh=self.use_mesh,
+                                       mesh_voxel=self.mesh_voxel or None)
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         self.report({'INFO'}, f"UniK3D: {out['points']} points from {out['frames']} frames "
                               f"({out['dropped']} voxels dropped as inconsistent)"
+                              + (f"; mesh of {len(out['mesh'].data.polygons)} faces at "
+                                 f"{out['mesh_voxel']:.3f} m" if out["mesh"] is not None else "")
                               + (f"; {out['ply']}" if out["ply"] else ""))
         return {'FINISHED'}
 
