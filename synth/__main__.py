@@ -1,11 +1,47 @@
-"""CLI: python -m synth --out DIR --count N --seed S [--size WxH] [--groups ...]"""
+"""CLI: python -m synth --out DIR --count N --seed S [--size WxH] [--groups ...]            (samples)
+       python -m synth clips --out DIR --count N --seed S [--frames 8] [--size 96x72]
+                             [--groups pinhole,fisheye]                                    (clips)"""
 from __future__ import annotations
 
 import argparse
 import sys
 
 
+def clips_main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m synth clips",
+                                     description="Render short clips through a moving camera, with per-frame "
+                                                 "ground truth, the camera path and a lossless movie.")
+    parser.add_argument("--out", required=True, help="clip set folder (created)")
+    parser.add_argument("--count", type=int, required=True, help="number of clips")
+    parser.add_argument("--seed", type=int, default=0, help="set seed (clip i is fixed by seed and i)")
+    parser.add_argument("--start", type=int, default=0, help="index of the first clip (to extend a set)")
+    parser.add_argument("--frames", type=int, default=8, help="frames per clip")
+    parser.add_argument("--size", default="96x72", help="WIDTHxHEIGHT")
+    parser.add_argument("--groups", default="pinhole,fisheye", help="lens groups, comma-separated")
+    parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
+    parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
+    args = parser.parse_args(argv)
+    from unik3d_blender.errors import AddonError
+    try:
+        from . import cameras
+        if args.lens is not None and args.lens not in cameras.FISHEYE_TYPES:
+            raise AddonError(f"--lens {args.lens!r}: choose from {','.join(cameras.FISHEYE_TYPES)}")
+        from .generate import parse_size
+        size = parse_size(args.size)
+        groups = tuple(g.strip() for g in args.groups.split(",") if g.strip())
+        from .clips import generate_clips
+        generate_clips(args.out, args.count, args.seed, size, groups, frames=args.frames, start=args.start,
+                       threads=args.threads, lens=args.lens)
+    except AddonError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["clips"]:
+        return clips_main(argv[1:])
     parser = argparse.ArgumentParser(prog="python -m synth",
                                      description="Render synthetic RGB + ground-truth rays/distance/depth.")
     parser.add_argument("--out", required=True, help="dataset folder (created)")

@@ -62,13 +62,10 @@ class Session:
         self.scene.camera = self.camera
         self._tmp = tempfile.TemporaryDirectory(prefix="unik3d_synth_", dir=work_dir)
 
-    def sample(self, seed: int, index: int, group: str, size: tuple[int, int],
-               lens: str | None = None, layout: str | None = None,
-               fov_deg: float | None = None, tilt: tuple[float, float] | None = None) -> tuple[dict, dict]:
-        """Build, render and read back sample `index`; returns (arrays, info). `lens`, `layout`
-        ("room"/"outdoor"), `fov_deg` (fisheye) and `tilt` ((pitch, roll) in radians) pin what is
-        otherwise drawn at random."""
-        rng = np.random.default_rng([seed, index])
+    def build(self, rng: np.random.Generator, group: str, size: tuple[int, int], lens: str | None = None,
+              layout: str | None = None, fov_deg: float | None = None) -> tuple[dict, str, dict, "scenes.Builder"]:
+        """Draw a lens and build a scene (and its sky) from `rng`: (camera spec, layout, scene
+        facts, builder). The camera is not placed and nothing is rendered."""
         width, height = cameras.output_size(group, *size)
         spec = cameras.sample_camera(rng, group, width, height, lens, fov_deg)
         layout = layout or ("room" if rng.random() < 0.6 else "outdoor")
@@ -81,6 +78,17 @@ class Session:
             hz = scenes.random_colour(rng, (0.0, 0.25), (0.75, 1.0))
             zen = scenes.random_colour(rng, (0.3, 0.7), (0.5, 0.9))
             materials.set_sky(self.library["world"], hz, zen, float(rng.uniform(0.6, 1.5)))
+        return spec, layout, facts, builder
+
+    def sample(self, seed: int, index: int, group: str, size: tuple[int, int],
+               lens: str | None = None, layout: str | None = None,
+               fov_deg: float | None = None, tilt: tuple[float, float] | None = None) -> tuple[dict, dict]:
+        """Build, render and read back sample `index`; returns (arrays, info). `lens`, `layout`
+        ("room"/"outdoor"), `fov_deg` (fisheye) and `tilt` ((pitch, roll) in radians) pin what is
+        otherwise drawn at random."""
+        rng = np.random.default_rng([seed, index])
+        spec, layout, facts, builder = self.build(rng, group, size, lens, layout, fov_deg)
+        width, height = spec["size"]
         pitch, roll, yaw = _pose(rng, group, layout, facts.get("look"))
         if tilt is not None:  # drawn anyway, so the rest of the sample stays what (seed, index) makes
             pitch, roll = float(tilt[0]), float(tilt[1])

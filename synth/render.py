@@ -125,12 +125,15 @@ def _quiet_stdout():
         os.close(devnull)
 
 
-def render_arrays(scene, camera_obj, exr_path: str, exposure_key: float = 0.75) -> dict:
+def render_arrays(scene, camera_obj, exr_path: str, exposure_key: float = 0.75,
+                  exposure: float | None = None) -> dict:
     """Render the current scene and return RGB + ground truth at the output size.
 
     Returns `image` (H,W,3) uint8, `rays` (H,W,3) float32 unit OpenCV rays (NaN where the lens
     sees nothing), `distance`, `depth` (H,W) float32 (NaN where no surface), `mask` (H,W) bool,
-    `object_index` (H,W) uint16 (0 = sky / nothing), `exposure` (the scale applied before sRGB).
+    `object_index` (H,W) uint16 (0 = sky / nothing), `exposure` (the scale applied before sRGB:
+    from `exposure_key` by auto-exposure, or `exposure` itself when given — a clip keeps its
+    first frame's, so the movie does not pump).
     """
     scene.render.filepath = exr_path
     with _quiet_stdout():
@@ -170,8 +173,9 @@ def render_arrays(scene, camera_obj, exr_path: str, exposure_key: float = 0.75) 
     # Photographic auto-exposure: the 97th luminance percentile of the lens' area maps to
     # `exposure_key` (the raw renders vary a lot between a lamp-lit room and a sunny street).
     lum = rgb @ np.array([0.2126, 0.7152, 0.0722])
-    ref = float(np.percentile(lum[seen], 97)) if seen.any() else 1.0
-    exposure = exposure_key / max(ref, 1e-6)
+    if exposure is None:
+        ref = float(np.percentile(lum[seen], 97)) if seen.any() else 1.0
+        exposure = exposure_key / max(ref, 1e-6)
     image = linear_to_srgb_u8(rgb * exposure)
     image[~seen] = 0
     return {"image": image, "rays": rays.astype(np.float32), "distance": distance.astype(np.float32),
