@@ -1,6 +1,6 @@
 """CLI: python -m synth --out DIR --count N --seed S [--size WxH] [--groups ...]            (samples)
        python -m synth clips --out DIR --count N --seed S [--frames 8] [--size 96x72]
-                             [--groups pinhole,fisheye]                                    (clips)"""
+                             [--groups pinhole,fisheye] [--layout room|outdoor]            (clips)"""
 from __future__ import annotations
 
 import argparse
@@ -19,6 +19,8 @@ def clips_main(argv: list[str]) -> int:
     parser.add_argument("--size", default="96x72", help="WIDTHxHEIGHT")
     parser.add_argument("--groups", default="pinhole,fisheye", help="lens groups, comma-separated")
     parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
+    parser.add_argument("--layout", choices=("room", "outdoor"), default=None,
+                        help="pin the scene layout (default: drawn per clip, 60 %% rooms)")
     parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
     args = parser.parse_args(argv)
     from unik3d_blender.errors import AddonError
@@ -31,7 +33,7 @@ def clips_main(argv: list[str]) -> int:
         groups = tuple(g.strip() for g in args.groups.split(",") if g.strip())
         from .clips import generate_clips
         generate_clips(args.out, args.count, args.seed, size, groups, frames=args.frames, start=args.start,
-                       threads=args.threads, lens=args.lens)
+                       threads=args.threads, lens=args.lens, layout=args.layout)
     except AddonError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -192,7 +192,8 @@ def write_meta(out: Path, settings: dict, clips: list[dict]) -> None:
 
 def generate_clips(out: str | Path, count: int, seed: int = 0, size: tuple[int, int] = (96, 72),
                    groups: Sequence[str] = GROUPS, frames: int = 8, start: int = 0, threads: int = 0,
-                   lens: str | None = None, progress: Callable[[str], None] | None = print) -> list[dict]:
+                   lens: str | None = None, layout: str | None = None,
+                   progress: Callable[[str], None] | None = print) -> list[dict]:
     """Write clips start..start+count−1 into `out` (clip i uses group i mod len(groups))."""
     if count < 1:
         raise AddonError(f"--count {count}: must be at least 1")
@@ -214,9 +215,10 @@ def generate_clips(out: str | Path, count: int, seed: int = 0, size: tuple[int, 
     entries = []
     t0 = time.perf_counter()
     for k, index in enumerate(range(start, start + count)):
-        entries.append(render_clip(session, out, seed, index, groups[index % len(groups)], size, frames, lens))
+        entries.append(render_clip(session, out, seed, index, groups[index % len(groups)], size, frames, lens,
+                                   layout))
         if progress:
             rate = (k + 1) * frames / (time.perf_counter() - t0)
             progress(f"{k + 1}/{count} clips ({rate:.1f} frames/s)")
-    write_meta(out, {"size": list(size), "groups": list(groups), "frames": frames}, entries)
+    write_meta(out, {"size": list(size), "groups": list(groups), "frames": frames, "layout": layout}, entries)
     return entries

@@ -4,10 +4,22 @@
                              [--plot out.png] [--resolution-level 9] [--max-depth M] [--limit N]
                              [--baseline TRAIN_DIR]
 
-Prints the paper's table layout (one row per checkpoint; per group S.FoV / L.FoV / Pano:
-δ1^SSI, F_A, ρ_A, A.Rel, RMSE), writes one CSV row per sample and checkpoint (with the horizontal
-FoV read from the predicted rays, for the camera checks), and draws the mean angular-error and F1
-curves per group into a PNG (with pillow; matplotlib is not needed).
+    python -m training.evaluate --weights W [--weights W2 ...] --clips DIR [--csv out.csv]
+                             [--voxel 0.05] [--threshold 0.05] [--stabilise off,scale]
+                             [--resolution-level 9] [--limit N]
+
+With --data (a sample set of `python -m synth`): prints the paper's table layout (one row per
+checkpoint; per group S.FoV / L.FoV / Pano: δ1^SSI, F_A, ρ_A, A.Rel, RMSE), writes one CSV row
+per sample and checkpoint (with the horizontal FoV read from the predicted rays, for the camera
+checks), and draws the mean angular-error and F1 curves per group into a PNG (with pillow;
+matplotlib is not needed).
+
+With --clips (a clip set of `python -m synth clips`): the temporal metrics of training/clips.py
+per clip, model and stabilise mode — the per-frame scale error's mean and spread over the clip
+(flicker), without and with the add-on's `scale` stabilisation along the ground-truth camera path,
+and the fused cloud's accuracy, completeness, Chamfer distance and F-score at --threshold against
+the clip's ground-truth scene. A `ground-truth` row (the ground truth fed through the same path)
+comes first: it shows what the fusion and its vote lose on their own.
 """
 from __future__ import annotations
 
@@ -264,7 +276,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="add the constant baselines of this training set: 'constant' (mean camera and "
                              "mean distance, the same for every image) and 'per-group' (the same means per "
                              "metric group, told each image's group)")
-    parser.add_argument("--data", required=True, help="dataset folder (python -m synth)")
+    parser.add_argument("--data", help="dataset folder (python -m synth)")
+    parser.add_argument("--clips", help="clip set folder (python -m synth clips): temporal metrics")
+    parser.add_argument("--voxel", type=float, default=0.05, help="--clips: fusion voxel in metres")
+    parser.add_argument("--threshold", type=float, default=0.05, help="--clips: F-score distance threshold (m)")
+    parser.add_argument("--stabilise", default="off,scale", help="--clips: stabilise modes, comma-separated")
     parser.add_argument("--csv", help="write per-sample metrics here")
     parser.add_argument("--plot", help="write the angular-error and F1 curves here (PNG)")
     parser.add_argument("--resolution-level", type=int, default=9)
@@ -276,6 +292,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quiet", action="store_true", help="no per-sample progress lines")
     args = parser.parse_args(argv)
     try:
+        if (args.data is None) == (args.clips is None):
+            raise UniK3DError("give one of --data DIR (samples) or --clips DIR (clips)")
+        if args.clips is not None:
+            return _main_clips(args)
         if not args.weights and not args.baseline:
             raise UniK3DError("give --weights (and/or --baseline TRAIN_DIR)")
         if args.max_depth is not None and not args.max_depth > 0.2:
@@ -318,6 +338,43 @@ def main(argv: list[str] | None = None) -> int:
     except UniK3DError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _main_clips(args) -> int:
+    from . import clips as clipset
+    for opt in ("baseline", "plot", "groups", "max_depth"):
+        if getattr(args, opt) is not None:
+            raise UniK3DError(f"--{opt.replace('_', '-')} is for --data sets, not --clips")
+    if not args.voxel > 0:
+        raise UniK3DError(f"--voxel {args.voxel}: must be more than 0 m")
+    if not args.threshold > 0:
+        raise UniK3DError(f"--threshold {args.threshold}: must be more than 0 m")
+    modes = clipset.check_modes(args.stabilise)
+    folders = clipset.list_clips(args.clips)
+    if args.limit:
+        folders = folders[: args.limit]
+    log = None if args.quiet else (lambda m: print(m, file=sys.stderr))
+    rows = clipset.evaluate_clips(clipset.ground_truth, folders, "ground-truth", args.voxel, args.threshold,
+                                  modes, log)
+    names = {"ground-truth"}
+    for weights in args.weights:
+        import model
+        predictor = model.load(None if weights == "default" else weights, device=args.device)
+        name = Path(weights).name if weights != "default" else "default"
+        if name in names:
+            name = f"{name}#{len(names) + 1}"
+        names.add(name)
+
+        def predict(sample, predictor=predictor):
+            return predictor.predict(sample["image"], resolution_level=args.resolution_level)
+        rows += clipset.evaluate_clips(predict, folders, name, args.voxel, args.threshold, modes, log)
+    print(f"UniK3D temporal evaluation on {args.clips}: {len(folders)} clips, resolution level "
+          f"{args.resolution_level}")
+    print(clipset.format_table(rows))
+    if args.csv:
+        clipset.write_csv(args.csv, rows)
+        print(f"wrote {args.csv}")
     return 0
 
 
