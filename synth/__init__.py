@@ -3,6 +3,7 @@ rays, distance and depth read back from the render (docs/DATASET.md has the fold
 
     python -m synth --out DIR --count N --seed S [--size 160x120]
                                    [--groups pinhole,fisheye,pano]
+    python -m synth clips --out DIR --count N --seed S [--frames 8]     (synth.clips)
 
 `Session` and `generate` need bpy and load it when first used; the analytic set
 (`synth.moving_set`) is numpy only.

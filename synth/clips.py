@@ -9,6 +9,9 @@ The path is a dolly: the camera travels a straight line centred on the scene's c
 and keeps looking towards the scene (the room's middle, or a drawn direction outdoors). In a room
 the line is short (0.3–0.6 m) and clipped to stay 0.4 m inside the walls; outdoors it is 1–3 m at
 a constant height above the ground.
+
+Rendering needs bpy (loaded when a clip is rendered); the helpers `world_points` and
+`voxel_downsample` are numpy only.
 """
 from __future__ import annotations
 
@@ -18,12 +21,9 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-import bpy
 import numpy as np
 
 from unik3d_blender.errors import AddonError
-from . import cameras, render, writer
-from .generate import Session, _pose, measured_fov
 
 FORMAT = "unik3d-synth-clips"       # the set's meta.json
 CLIP_FORMAT = "unik3d-synth-clip"   # each clip's camera_path.json
@@ -45,6 +45,7 @@ def clip_name(index: int) -> str:
 def camera_path(rng: np.random.Generator, frames: int, group: str, layout: str, facts: dict
                 ) -> list[tuple[np.ndarray, tuple[float, float, float]]]:
     """Per frame (location, Blender rotation_euler) of a dolly with a slight pan and tilt."""
+    from .generate import _pose
     pitch, roll, yaw = _pose(rng, group, layout, facts.get("look"))
     pitch = float(np.clip(pitch, -0.5, 0.5))  # steep views of the floor or ceiling say little
     start = np.asarray(facts["camera"], np.float64)
@@ -112,9 +113,14 @@ def write_movie(path: Path, images: Sequence[np.ndarray]) -> bool:
     return True
 
 
-def render_clip(session: Session, out: Path, seed: int, index: int, group: str, size: tuple[int, int],
+def render_clip(session, out: Path, seed: int, index: int, group: str, size: tuple[int, int],
                 frames: int, lens: str | None = None, layout: str | None = None) -> dict:
-    """Build, render and write clip `index` into out/clip_NNNNNN/; returns its meta entry."""
+    """Build, render and write clip `index` into out/clip_NNNNNN/ with a `generate.Session`;
+    returns its meta entry."""
+    import bpy
+
+    from . import cameras, render, writer
+    from .generate import measured_fov
     rng = np.random.default_rng([seed, index, CLIP_STREAM])
     spec, layout, facts, builder = session.build(rng, group, size, lens, layout)
     width, height = spec["size"]
@@ -211,6 +217,7 @@ def generate_clips(out: str | Path, count: int, seed: int = 0, size: tuple[int, 
         if fmt != FORMAT:
             raise AddonError(f"{out}: holds another kind of set (meta.json format {fmt!r}); use a new folder")
     out.mkdir(parents=True, exist_ok=True)
+    from .generate import Session
     session = Session(threads, work_dir=str(out))
     entries = []
     t0 = time.perf_counter()
