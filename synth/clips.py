@@ -70,6 +70,33 @@ def camera_path(rng: np.random.Generator, frames: int, group: str, layout: str, 
     return out
 
 
+def face_open_space(scene, path: list, misses: float = 50.0) -> list:
+    """The path turned (about the vertical, all frames alike) to look where the scene is deepest
+    from its middle frame: a clip that stares at a wall or a cupboard a metre away says little
+    about fusing a shot. Ray casts a small fan per candidate heading (30° apart); a ray that hits
+    nothing counts `misses` metres. Deterministic for a given scene."""
+    import bpy
+    from mathutils import Vector
+    loc, (rx, _ry, rz) = path[len(path) // 2]
+    pitch = rx - math.pi / 2
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+
+    def depth(yaw: float) -> float:
+        out = []
+        for dy in np.radians([-15.0, -7.5, 0.0, 7.5, 15.0]):
+            for dp in np.radians([-5.0, 0.0, 5.0]):
+                p, y = pitch + dp, yaw + dy
+                d = Vector((-math.sin(y) * math.cos(p), math.cos(y) * math.cos(p), math.sin(p)))
+                hit, where, *_ = scene.ray_cast(depsgraph, Vector(loc.tolist()), d)
+                out.append((where - Vector(loc.tolist())).length if hit else misses)
+        return float(np.median(out))
+
+    turns = np.radians([0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0])
+    scores = [depth(rz + t) for t in turns]
+    best = turns[int(np.argmax(scores))]  # the first of equal scores: the smallest turn
+    return [(loc, (e[0], e[1], e[2] + best)) for loc, e in path]
+
+
 def world_points(arrays: dict, matrix_world: np.ndarray) -> np.ndarray:
     """The frame's ground-truth surface points in world space (N, 3), hit pixels only."""
     m = np.asarray(matrix_world, np.float64)
@@ -125,6 +152,8 @@ def render_clip(session, out: Path, seed: int, index: int, group: str, size: tup
     spec, layout, facts, builder = session.build(rng, group, size, lens, layout)
     width, height = spec["size"]
     path = camera_path(rng, frames, group, layout, facts)
+    bpy.context.view_layer.update()
+    path = face_open_space(session.scene, path)
     cameras.apply_camera(session.camera.data, spec)
     render.set_resolution(session.scene, spec)
     base_seed = int(rng.integers(1 << 30))

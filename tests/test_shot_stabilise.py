@@ -160,7 +160,7 @@ def lens_noise_runner(truth: Truth):
 
 def _fitted(truth: Truth, pc2_path) -> np.ndarray:
     """Per-frame (fx, fy, cx, cy) of the cached rays."""
-    from unik3d_blender.video.fuse import fit_pinhole_grid
+    from unik3d_blender.video.project import fit_pinhole_grid
     _, data = pc2.read(pc2_path)
     g = Grid(truth.width, truth.height, 1)
     return np.array([fit_pinhole_grid(np.asarray(d), g.rows, g.cols)[0] for d in data])

@@ -150,12 +150,13 @@ def test_ground_truth_scores_perfectly(clip_set, index):
                                                       voxel=0.05, threshold=0.05)}
     off = rows["off"]
     assert abs(off["scale_mean"]) < 1e-6 and off["flicker"] < 1e-6
-    # Every fused point is on the scene; a few per cent of the scene can be voted out at this tiny
-    # size (at depth edges a frame's coarse distance map "sees through" a voxel): recall, not precision.
+    # Every fused point is on the scene, and the vote keeps all of it: at a depth edge a frame sees
+    # through a voxel only when all four neighbouring samples lie beyond it.
     assert off["precision"] == 1.0 and off["acc_median"] < 1e-4 and off["fused_points"] > 100
-    assert off["chamfer"] <= 0.05 / 2 and off["recall"] > 0.95 and off["fscore"] > 0.97
-    if index == 0:  # along a pinhole the stabiliser compares the same world points: nothing to correct
-        assert rows["scale"]["flicker"] < 1e-3 and rows["scale"]["fscore"] > 0.97
+    assert off["chamfer"] <= 0.05 / 2 and off["recall"] > 0.99 and off["fscore"] > 0.99
+    # Along the path the stabiliser compares the same world points (projected through a pinhole,
+    # or through the fisheye's own rays): nothing to correct, nothing moved.
+    assert rows["scale"]["flicker"] < 1e-3 and rows["scale"]["fscore"] > 0.97
 
 
 @pytest.mark.parametrize("index", [0, 1], ids=["pinhole", "fisheye"])

@@ -9,13 +9,14 @@ uncertainty, larger = less reliable; floored at the network's smallest value, e^
 prediction without one counts fully but finitely).
 
 Agreement (`VoxelFusion.vote`, a second pass over the same frames): each voxel's fused point is
-projected into every fused frame that looks at it; the frame's own predicted distance along that
-ray either agrees with the point's distance (within a relative tolerance or one voxel), lies
-beyond it (the frame sees through this place: it was empty then — a moving thing, or a wrong
-prediction), or in front of it (occluded: no vote). A voxel is kept when more frames agree on it
-than see through it, so a person walking across a static set leaves no trail, while a place seen
-by one frame alone (nothing contradicts it) stays, as does one no frame could vote on (rays too
-far from a pinhole to project into).
+projected into every fused frame that looks at it (through a pinhole, or the frame's own rays for
+other lenses: `project.py`); the frame's own predicted distance along that ray either agrees with
+the point's distance (within a relative tolerance or one voxel, or within the range of the four
+neighbouring samples at a depth edge), lies beyond it (every neighbour sees through this place: it
+was empty then — a moving thing, or a wrong prediction), or in front of it (occluded: no vote). A
+voxel is kept when more frames agree on it than see through it, so a person walking across a
+static set leaves no trail, while a place seen by one frame alone (nothing contradicts it) stays,
+as does one no frame could vote on.
 """
 from __future__ import annotations
 
@@ -24,12 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import AddonError
-from .solve_scale import sample_distance
+from .project import CV_TO_LOCAL, frame_projector
+from .solve_scale import nearest_distance, sample_distance
 
 CONFIDENCE_FLOOR = float(np.exp(-8.0))  # the network clamps its log confidence at −8
 _BITS = 21                               # voxel index range per axis: ±2^20 voxels
 _HALF = 1 << (_BITS - 1)
-CV_TO_LOCAL = np.array([1.0, -1.0, -1.0])
 
 
 def weights_from_confidence(confidence: np.ndarray | None, n: int) -> np.ndarray:
@@ -39,33 +40,6 @@ def weights_from_confidence(confidence: np.ndarray | None, n: int) -> np.ndarray
     w = 1.0 / np.maximum(c, CONFIDENCE_FLOOR)
     w[~np.isfinite(c)] = 1.0  # no confidence stored for this frame: every point counts the same
     return w
-
-
-def fit_pinhole_grid(local: np.ndarray, rows: np.ndarray, cols: np.ndarray
-                     ) -> tuple[np.ndarray, float] | None:
-    """(fx, fy, cx, cy) and the rms residual in pixels of a pinhole through a frame's grid of
-    camera-local (Blender axes) points; None when too few points look forward."""
-    gh, gw = len(rows), len(cols)
-    p = np.asarray(local, np.float64).reshape(gh, gw, 3) * CV_TO_LOCAL
-    r, c = np.meshgrid(rows + 0.5, cols + 0.5, indexing="ij")
-    ok = p[..., 2] > 1e-9
-    if ok.sum() < 6:
-        return None
-    a, b = p[..., 0][ok] / p[..., 2][ok], p[..., 1][ok] / p[..., 2][ok]
-    sx = np.polyfit(a, c[ok], 1)
-    sy = np.polyfit(b, r[ok], 1)
-    res = np.sqrt(np.mean((np.polyval(sx, a) - c[ok]) ** 2 + (np.polyval(sy, b) - r[ok]) ** 2))
-    return np.array([sx[0], sy[0], sx[1], sy[1]]), float(res)
-
-
-def projection(local: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
-    """(fx, fy, cx, cy) to project into a frame, or None when its rays are too far from a
-    pinhole to project reliably (rms residual over 1 % of the picture's larger side, at least
-    half a pixel: a frame's lens is fitted as a pinhole anyway, see camera_fit.fit_pinhole)."""
-    fit = fit_pinhole_grid(local, rows, cols)
-    if fit is None or fit[1] > max(0.5, 0.01 * (max(rows[-1], cols[-1]) + 1)):
-        return None
-    return fit[0]
 
 
 def voxel_keys(index: np.ndarray) -> np.ndarray:
@@ -181,15 +155,15 @@ class VoxelFusion:
     def vote(self, cam_to_world: np.ndarray, local: np.ndarray, rows: np.ndarray,
              cols: np.ndarray, valid: np.ndarray | None = None) -> bool:
         """One frame's votes: `local` its grid of camera-local points (Blender camera axes),
-        `cam_to_world` its rigid pose. False when the frame is not a pinhole (no votes)."""
+        `cam_to_world` its rigid pose; any lens (`project.frame_projector`). False when the
+        frame has too few rays to project into (no votes)."""
         if len(self.agree) != len(self.keys):  # votes start after the last frame is added
             self.agree = np.zeros(len(self.keys), np.int32)
             self.disagree = np.zeros(len(self.keys), np.int32)
         local = np.asarray(local, np.float64)
-        fit = projection(local, rows, cols)
-        if fit is None:
+        project = frame_projector(local, rows, cols)
+        if project is None:
             return False
-        fx, fy, cx, cy = fit
         dist = np.linalg.norm(local, axis=1)
         bad = ~np.isfinite(dist) | (dist <= 0)
         if valid is not None:
@@ -198,17 +172,20 @@ class VoxelFusion:
         dist = dist.reshape(len(rows), len(cols))
         m = np.asarray(cam_to_world, np.float64)
         rel = (self.points() - m[:3, 3]) @ m[:3, :3]  # camera-local, Blender axes
-        cv = rel * CV_TO_LOCAL
-        ahead = cv[:, 2] > 1e-6
-        z = np.where(ahead, cv[:, 2], 1.0)
-        x = fx * cv[:, 0] / z + cx
-        y = fy * cv[:, 1] / z + cy
+        x, y, ahead = project(rel * CV_TO_LOCAL)
         seen = sample_distance(dist, rows, cols, x, y)
+        lo, hi = nearest_distance(dist, rows, cols, x, y)
         here = np.linalg.norm(rel, axis=1)
         slack = np.maximum(self.tolerance * here, self.voxel)
         looked = ahead & np.isfinite(seen)
-        self.agree += (looked & (np.abs(seen - here) <= slack)).astype(np.int32)
-        self.disagree += (looked & (seen > here + slack)).astype(np.int32)
+        with np.errstate(invalid="ignore"):
+            # Near a depth edge (or along a grazing surface) the point may lie on either side of
+            # the frame's neighbouring samples: within their range it agrees, and the frame sees
+            # through it only when every neighbour lies beyond it.
+            agree = (np.abs(seen - here) <= slack) | ((lo - slack <= here) & (here <= hi + slack))
+            through = lo > here + slack
+        self.agree += (looked & agree).astype(np.int32)
+        self.disagree += (looked & ~agree & through).astype(np.int32)
         return True
 
     def result(self) -> Fused:

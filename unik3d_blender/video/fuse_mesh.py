@@ -16,7 +16,7 @@ Carving (`SurfaceFusion.carve`, a second pass like the cloud's vote): every stor
 projected into each frame; a frame that sees well beyond it (further than the band) records it
 as free space. A surface seen by one frame and seen through by several — a moving thing — then
 averages to free space and leaves no surface, while a static surface is never seen through.
-Like the vote, it needs frames whose rays fit a pinhole (`fuse.projection`); others do not carve.
+Like the vote, it projects through a pinhole or the frame's own rays (`project.py`), any lens.
 
 Extraction (`SurfaceFusion.mesh`): a cell is the cube between eight neighbouring voxel centres,
 all observed; where their signed distances change sign, the cell gets one vertex at the mean of
@@ -29,8 +29,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import AddonError
-from .fuse import CV_TO_LOCAL, projection, voxel_index, voxel_keys, weights_from_confidence
-from .solve_scale import sample_distance
+from .fuse import voxel_index, voxel_keys, weights_from_confidence
+from .project import CV_TO_LOCAL, frame_projector
+from .solve_scale import nearest_distance, sample_distance
 
 TRUNCATION = 3.0  # band half-width in voxels: wide enough to absorb a few percent of depth noise
 
@@ -118,12 +119,11 @@ class SurfaceFusion:
     def carve(self, cam_to_world: np.ndarray, local: np.ndarray, rows: np.ndarray, cols: np.ndarray,
               valid: np.ndarray | None = None, confidence: np.ndarray | None = None) -> bool:
         """One frame's free space: `local` its grid of camera-local points (Blender camera axes),
-        `cam_to_world` its rigid pose. False when its rays do not fit a pinhole (no carving)."""
+        `cam_to_world` its rigid pose. False when it has too few rays to project into."""
         local = np.asarray(local, np.float64)
-        fit = projection(local, rows, cols)
-        if fit is None or not len(self.keys):
+        project = frame_projector(local, rows, cols) if len(self.keys) else None
+        if project is None:
             return False
-        fx, fy, cx, cy = fit
         dist = np.linalg.norm(local, axis=1)
         bad = ~np.isfinite(dist) | (dist <= 0)
         if valid is not None:
@@ -134,14 +134,12 @@ class SurfaceFusion:
         m = np.asarray(cam_to_world, np.float64)
         centre = (voxel_index(self.keys) + 0.5) * self.voxel
         rel = (centre - m[:3, 3]) @ m[:3, :3]
-        cv = rel * CV_TO_LOCAL
-        ahead = cv[:, 2] > 1e-6
-        z = np.where(ahead, cv[:, 2], 1.0)
-        x, y = fx * cv[:, 0] / z + cx, fy * cv[:, 1] / z + cy
-        seen = sample_distance(dist.reshape(shape), rows, cols, x, y)
+        x, y, ahead = project(rel * CV_TO_LOCAL)
+        near, _ = nearest_distance(dist.reshape(shape), rows, cols, x, y)
         band = self.truncation * self.voxel
         with np.errstate(invalid="ignore"):
-            free = ahead & (seen > np.linalg.norm(rel, axis=1) + band)
+            # Free only when every neighbouring sample lies beyond the band (not across an edge).
+            free = ahead & (near > np.linalg.norm(rel, axis=1) + band)
         w = sample_distance(weight, rows, cols, x[free], y[free])
         w = np.where(np.isfinite(w), w, 1.0)
         self.w[free] += w

@@ -15,7 +15,7 @@ import numpy as np
 import bpy
 
 from ..errors import AddonError
-from . import attrs, pc2, stabilise
+from . import attrs, pc2, project, stabilise
 from .grid import Grid
 
 
@@ -68,7 +68,7 @@ def stabilise_cache(pc2_path, grid: Grid, records: list[dict], rig=None, scene=N
     for k, factor in enumerate(factors):
         data[k] *= np.float32(factor)
     if lens:
-        fits = [stabilise.projection(np.asarray(data[k]), grid.rows, grid.cols)
+        fits = [project.projection(np.asarray(data[k]), grid.rows, grid.cols)
                 for k in range(shape[0])]
         smooth = stabilise.smooth_intrinsics(fits)
         for k in range(shape[0]):

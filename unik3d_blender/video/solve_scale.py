@@ -65,6 +65,25 @@ def _bracket(coords: np.ndarray, samples: np.ndarray) -> tuple[np.ndarray, np.nd
     return i, (x - lo) / np.maximum(hi - lo, 1e-12)
 
 
+def nearest_distance(dist: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                     x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(smallest, largest) of the four grid distances around each image point (x right, y down,
+    pixels from the top-left corner), NaN where none is valid or outside the picture: at a depth
+    edge the point may belong to either side, so a vote needs the whole range."""
+    x = np.asarray(x, np.float64) - 0.5
+    y = np.asarray(y, np.float64) - 0.5
+    outside = (x < -0.5) | (y < -0.5) | (x > cols[-1] + 0.5) | (y > rows[-1] + 0.5)
+    r, _ = _bracket(y, rows.astype(np.float64))
+    c, _ = _bracket(x, cols.astype(np.float64))
+    r1 = np.minimum(r + 1, len(rows) - 1)
+    c1 = np.minimum(c + 1, len(cols) - 1)
+    quad = np.stack([dist[r, c], dist[r, c1], dist[r1, c], dist[r1, c1]], -1)
+    lo, hi = np.fmin.reduce(quad, -1), np.fmax.reduce(quad, -1)
+    lo[outside] = np.nan
+    hi[outside] = np.nan
+    return lo, hi
+
+
 def sample_distance(dist: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                     x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Distances at image points (x right, y down, in pixels from the top-left corner) from a
@@ -80,8 +99,9 @@ def sample_distance(dist: np.ndarray, rows: np.ndarray, cols: np.ndarray,
     quad = np.stack([dist[r, c], dist[r, c1], dist[r1, c], dist[r1, c1]], -1)
     weights = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], -1)
     with np.errstate(invalid="ignore"):
+        # fmax/fmin skip NaN (and stay quiet where all four are NaN).
         smooth = np.all(np.isfinite(quad), -1) & \
-            (np.nanmax(quad, -1) <= EDGE_RATIO * np.nanmin(quad, -1))
+            (np.fmax.reduce(quad, -1) <= EDGE_RATIO * np.fmin.reduce(quad, -1))
     blended = np.sum(np.where(np.isfinite(quad), quad, 0.0) * weights, -1)
     # Nearest valid corner: the one with the largest weight among the finite ones.
     w_valid = np.where(np.isfinite(quad), weights, -1.0)

@@ -5,11 +5,11 @@ frame to frame, which shows as the set breathing. How each frame's scale relates
 previous frame's is measured by one robust ratio on reliable pixels (confidence at or below the
 frame's median: UniK3D's confidence is an uncertainty, larger = less reliable):
   - with a known camera motion (the shot follows a tracked camera), the previous frame's points
-    are carried into the world, projected into this frame, and their distance from this camera
+    are carried into the world, projected into this frame (through a pinhole, or this frame's own
+    rays for a fisheye or a panorama: project.py), and their distance from this camera
     compared with this frame's predicted distance there — the same world points, so the camera's
     own motion is not mistaken for a change of scale;
-  - without one (or when this frame's rays are too far from a pinhole to project into), the same
-    pixels are compared (right for the static, slowly moving parts of the view that dominate a
+  - without one, the same pixels are compared (right for the static, slowly moving parts of the view that dominate a
     robust median).
 Chained, the ratios give every frame's log scale relative to the first; each frame is then scaled
 to the centred moving average of its neighbours' (WINDOW frames): the frame-to-frame noise goes,
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fuse import CV_TO_LOCAL, projection
+from .project import CV_TO_LOCAL, frame_projector
 from .solve_scale import sample_distance
 
 MODES = ("off", "scale", "scale+lens")
@@ -54,27 +54,23 @@ def pair_ratio(prev_local: np.ndarray, local: np.ndarray, rows: np.ndarray, cols
     (Blender camera axes) of two frames; None when too few points match."""
     prev_local = np.asarray(prev_local, np.float64)
     local = np.asarray(local, np.float64)
-    fit = None if prev_pose is None or pose is None else projection(local, rows, cols)
-    if fit is None:  # no camera motion known, or no pinhole to project with: the same pixels
+    project = None if prev_pose is None or pose is None else frame_projector(local, rows, cols)
+    if project is None:  # no camera motion known (or no rays to project into): the same pixels
         both = _reliable(prev_local, prev_conf) & _reliable(local, conf)
         idx = _thin(both)
         if len(idx) < 16:
             return None
         r = np.linalg.norm(prev_local[idx], axis=1) / np.linalg.norm(local[idx], axis=1)
         return float(np.median(r))
-    fx, fy, cx, cy = fit
     idx = _thin(_reliable(prev_local, prev_conf))
     if len(idx) < 16:
         return None
     world = prev_local[idx] @ prev_pose[:3, :3].T + prev_pose[:3, 3]
     rel = (world - pose[:3, 3]) @ pose[:3, :3]
-    cv = rel * CV_TO_LOCAL
-    ahead = cv[:, 2] > 1e-6
-    z = np.where(ahead, cv[:, 2], 1.0)
+    x, y, ahead = project(rel * CV_TO_LOCAL)
     dist = np.linalg.norm(local, axis=1)
     dist[~_reliable(local, conf)] = np.nan
-    seen = sample_distance(dist.reshape(len(rows), len(cols)), rows, cols,
-                           fx * cv[:, 0] / z + cx, fy * cv[:, 1] / z + cy)
+    seen = sample_distance(dist.reshape(len(rows), len(cols)), rows, cols, x, y)
     here = np.linalg.norm(rel, axis=1)
     ok = ahead & np.isfinite(seen) & (seen > 0)
     if ok.sum() < 16:
