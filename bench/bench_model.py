@@ -27,6 +27,39 @@ ROOT = Path(__file__).resolve().parents[1]
 from fixture import fixture_weights  # noqa: E402  (bench/fixture.py, beside this script)
 
 
+def work_gflop(pred, image) -> dict:
+    """GFLOP of one predict by kind (torch's FLOP counter, with a formula for the CPU flash
+    attention kernel, which it does not count: 2·b·h·n_q·n_k·(d_qk + d_v))."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode, register_flop_formula
+    op = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu
+    try:
+        @register_flop_formula(op)
+        def _attention(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs):
+            b, h, n_q, d = query_shape
+            return 2 * b * h * n_q * key_shape[-2] * (d + value_shape[-1])
+    except RuntimeError:  # a newer torch counts it already
+        pass
+    with FlopCounterMode(display=False) as counter:
+        pred.predict(image, resolution_level=9)
+    counts = {str(k).split(".")[-1]: v / 1e9 for k, v in counter.get_flop_counts()["Global"].items()}
+    return {"total": sum(counts.values()), **counts}
+
+
+def gemm_gflops(repeats: int = 7, n: int = 2048) -> float:
+    """This CPU's fp32 matrix-multiply rate at the current thread count (median of `repeats`)."""
+    import numpy as np
+    import torch
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        times.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / float(np.median(times)) / 1e9
+
+
 def measure(weights: str, repeats: int, threads: int, precision: str) -> dict:
     import numpy as np
     import torch
@@ -48,10 +81,14 @@ def measure(weights: str, repeats: int, threads: int, precision: str) -> dict:
         cpu.append(time.process_time() - c0)
         load.append(os.getloadavg()[0])
     rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # After the timed runs (the counter slows a run down): the work, and what GEMM reaches here.
+    gemm = gemm_gflops()
+    work = work_gflop(pred, image) if precision == "exact" else None
     return {"median_s": float(np.median(times)), "times_s": times, "load_s": load_s, "warm_s": warm_s,
             "median_cpu_s": float(np.median(cpu)), "cpu_s": cpu, "loadavg": load,
             "peak_rss_gb": rss_kb * 1024 / 1e9, "net_hw": [int(v) for v in out["net_hw"]],
-            "threads": threads, "precision": pred.precision, "note": pred.precision_plan.note}
+            "threads": threads, "precision": pred.precision, "note": pred.precision_plan.note,
+            "work_gflop": work, "gemm_gflops": gemm}
 
 
 def machine() -> str:
@@ -101,6 +138,15 @@ def main() -> int:
                   f"warm-up run {r['warm_s']:.2f} s")
             print(f"  load average {min(r['loadavg']):.1f}-{max(r['loadavg']):.1f} on {os.cpu_count()} CPUs "
                   "(above ~0.3 other work shared the cores: the wall times are then upper bounds)")
+            if r["work_gflop"]:
+                w = r["work_gflop"]
+                kinds = ", ".join(f"{k} {v:.0f}" for k, v in sorted(w.items(), key=lambda kv: -kv[1])
+                                  if k != "total" and v >= 1)
+                rate = w["total"] / r["median_s"]
+                print(f"  work {w['total']:.0f} GFLOP a run ({kinds}): {rate:.0f} GFLOP/s at the median run;"
+                      f" fp32 GEMM (2048², {r['threads']} threads) reaches {r['gemm_gflops']:.0f} GFLOP/s here,"
+                      f" so this work takes at least {w['total'] / r['gemm_gflops']:.2f} s at that rate"
+                      f" ({100 * rate / r['gemm_gflops']:.0f} % of it reached)")
     return 0
 
 
