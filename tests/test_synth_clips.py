@@ -222,3 +222,64 @@ def test_cli_with_fixture_weights_prints_the_temporal_table(clip_set, fixture_ch
     assert all(np.isfinite(float(r["flicker"])) and 0.0 <= float(r["fscore"]) <= 1.0 for r in model_rows)
     table = [line for line in lines if line.startswith(("ground-truth", weights.name))]
     assert len(table) == 8  # one line per model, group and stabilise mode
+
+
+def _clip_runner(folder: Path):
+    """A worker stand-in answering with the clip's own ground truth for every requested frame."""
+    import os
+
+    def runner(request, on_event):
+        os.makedirs(request["out_dir"], exist_ok=True)
+        for i, v in enumerate(request["frames"]):
+            with np.load(folder / f"{int(v):06d}.npz") as gt:
+                rays, dist = gt["rays"], np.where(gt["mask"], gt["distance"], np.nan)
+            points = (np.nan_to_num(rays) * dist[..., None]).astype(np.float32)
+            path = os.path.join(request["out_dir"], f"frame_{int(v):06d}.npz")
+            np.savez(path + ".tmp.npz", points=points, rays=np.nan_to_num(rays).astype(np.float32),
+                     frame=np.int64(v))
+            os.replace(path + ".tmp.npz", path)
+            on_event({"event": "frame", "frame": int(v), "done": i + 1, "total": len(request["frames"])})
+        return {"ok": True}
+
+    return runner
+
+
+@pytest.mark.parametrize("index", [0, 1], ids=["pinhole", "fisheye"])
+def test_the_clip_reconstructs_along_its_camera_path_onto_its_scene(clip_set, tmp_path, index):
+    """The add-on's own path on a generated clip: its movie as the plate, a camera keyed from
+    camera_path.json as the tracked camera, the clip's ground truth as the network: every frame's
+    geometry lands on the clip's ground-truth scene, in world space."""
+    bpy = pytest.importorskip("bpy")
+    from mathutils import Matrix
+    from scipy.spatial import cKDTree
+    from unik3d_blender import video as uvideo
+    folder = clip_set / f"clip_{index:06d}"
+    path = json.loads((folder / "camera_path.json").read_text())
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("Tracked", bpy.data.cameras.new("Tracked"))
+    scene.collection.objects.link(cam)
+    cam.rotation_mode = "QUATERNION"
+    for f in path["frames"]:
+        loc, rot, _ = Matrix(f["matrix_world"]).decompose()
+        cam.location, cam.rotation_quaternion = loc, rot
+        cam.keyframe_insert("location", frame=f["frame"])
+        cam.keyframe_insert("rotation_quaternion", frame=f["frame"])
+    summary = uvideo.reconstruct_video(str(folder / path["movie"]), None, n_frames=len(path["frames"]),
+                                       cache_dir=tmp_path / "c", runner=_clip_runner(folder), scene=scene,
+                                       along_camera="Tracked", max_vertices=10**6)
+    assert summary["done"] == len(path["frames"])
+    with np.load(folder / "scene_points.npz") as s:
+        tree = cKDTree(s["points"])
+    mesh = summary["objects"]["mesh"]
+    for f in path["frames"]:
+        scene.frame_set(f["frame"])
+        ev = mesh.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        co = np.zeros(len(ev.data.vertices) * 3)
+        ev.data.vertices.foreach_get("co", co)
+        m = np.array(ev.matrix_world)
+        world = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+        world = world[np.linalg.norm(world - m[:3, 3], axis=1) > 1e-6]  # pixels without a surface
+        near, _ = tree.query(world)
+        # Within the scene cloud's own voxel (1 cm): its points are voxel means.
+        assert len(world) > 500 and np.percentile(near, 99) < path["scene_voxel"], f["frame"]
