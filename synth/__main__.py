@@ -7,27 +7,38 @@ import argparse
 import sys
 
 
+def _common(parser: argparse.ArgumentParser, what: str, size: str, groups: str) -> None:
+    """The options samples and clips share; `what` names the unit (sample, clip)."""
+    parser.add_argument("--out", required=True, help="folder (created)")
+    parser.add_argument("--count", type=int, required=True, help=f"number of {what}s")
+    parser.add_argument("--seed", type=int, default=0, help=f"set seed ({what} i is fixed by seed and i)")
+    parser.add_argument("--start", type=int, default=0, help=f"index of the first {what} (to extend a set)")
+    parser.add_argument("--size", default=size, help="WIDTHxHEIGHT")
+    parser.add_argument("--groups", default=groups, help="camera groups, comma-separated")
+    parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
+    parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
+
+
+def _check_lens(lens: str | None) -> None:
+    from unik3d_blender.errors import AddonError
+
+    from . import cameras
+    if lens is not None and lens not in cameras.FISHEYE_TYPES:
+        raise AddonError(f"--lens {lens!r}: choose from {','.join(cameras.FISHEYE_TYPES)}")
+
+
 def clips_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m synth clips",
                                      description="Render short clips through a moving camera, with per-frame "
                                                  "ground truth, the camera path and a lossless movie.")
-    parser.add_argument("--out", required=True, help="clip set folder (created)")
-    parser.add_argument("--count", type=int, required=True, help="number of clips")
-    parser.add_argument("--seed", type=int, default=0, help="set seed (clip i is fixed by seed and i)")
-    parser.add_argument("--start", type=int, default=0, help="index of the first clip (to extend a set)")
+    _common(parser, "clip", "96x72", "pinhole,fisheye")
     parser.add_argument("--frames", type=int, default=8, help="frames per clip")
-    parser.add_argument("--size", default="96x72", help="WIDTHxHEIGHT")
-    parser.add_argument("--groups", default="pinhole,fisheye", help="lens groups, comma-separated")
-    parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
     parser.add_argument("--layout", choices=("room", "outdoor"), default=None,
                         help="pin the scene layout (default: drawn per clip, 60 %% rooms)")
-    parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
     args = parser.parse_args(argv)
     from unik3d_blender.errors import AddonError
     try:
-        from . import cameras
-        if args.lens is not None and args.lens not in cameras.FISHEYE_TYPES:
-            raise AddonError(f"--lens {args.lens!r}: choose from {','.join(cameras.FISHEYE_TYPES)}")
+        _check_lens(args.lens)
         from .generate import parse_size
         size = parse_size(args.size)
         groups = tuple(g.strip() for g in args.groups.split(",") if g.strip())
@@ -46,23 +57,14 @@ def main(argv: list[str] | None = None) -> int:
         return clips_main(argv[1:])
     parser = argparse.ArgumentParser(prog="python -m synth",
                                      description="Render synthetic RGB + ground-truth rays/distance/depth.")
-    parser.add_argument("--out", required=True, help="dataset folder (created)")
-    parser.add_argument("--count", type=int, required=True, help="number of samples")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (sample i is fixed by seed and i)")
-    parser.add_argument("--start", type=int, default=0, help="index of the first sample (to extend a set)")
-    parser.add_argument("--size", default="160x120", help="WIDTHxHEIGHT (panoramas use WIDTHx(WIDTH/2))")
-    parser.add_argument("--groups", default="pinhole,fisheye,pano", help="camera groups, comma-separated")
-    parser.add_argument("--lens", default=None, help="force one fisheye type, e.g. FISHEYE_EQUISOLID")
+    _common(parser, "sample", "160x120", "pinhole,fisheye,pano")  # panoramas: WIDTHx(WIDTH/2)
     parser.add_argument("--tilt", type=float, default=None, metavar="DEG",
                         help="draw pitch and roll uniformly within ±DEG (default: mostly level poses)")
-    parser.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
     args = parser.parse_args(argv)
     from unik3d_blender.errors import AddonError
     try:
-        from . import cameras
+        _check_lens(args.lens)
         from .generate import generate, parse_groups, parse_size
-        if args.lens is not None and args.lens not in cameras.FISHEYE_TYPES:
-            raise AddonError(f"--lens {args.lens!r}: choose from {','.join(cameras.FISHEYE_TYPES)}")
         generate(args.out, args.count, args.seed, parse_size(args.size), parse_groups(args.groups),
                  start=args.start, threads=args.threads, lens=args.lens,
                  tilt_deg=args.tilt)

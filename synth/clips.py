@@ -208,21 +208,8 @@ def render_clip(session, out: Path, seed: int, index: int, group: str, size: tup
 
 def write_meta(out: Path, settings: dict, clips: list[dict]) -> None:
     """meta.json of a clip set, merged with the clips already listed (so `--start` extends it)."""
-    path = out / "meta.json"
-    merged: dict[str, dict] = {}
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except ValueError:
-            old = {}
-        if old.get("format") == FORMAT:
-            merged = {e["id"]: e for e in old.get("clips", [])}
-    merged.update({e["id"]: e for e in clips})
-    entries = [merged[k] for k in sorted(merged)]
-    meta = {"format": FORMAT, "version": FORMAT_VERSION, **settings, "count": len(entries), "clips": entries}
-    tmp = out / "meta.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=1))
-    tmp.replace(path)
+    from .writer import write_meta as write_index
+    write_index(out, settings, clips, fmt=FORMAT, version=FORMAT_VERSION, list_key="clips")
 
 
 def generate_clips(out: str | Path, count: int, seed: int = 0, size: tuple[int, int] = (96, 72),

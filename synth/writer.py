@@ -35,9 +35,10 @@ def write_sample(out_dir: Path, name: str, arrays: dict, info: dict) -> None:
     (out_dir / f"{name}.json").write_text(json.dumps(info, indent=1))
 
 
-def write_meta(out_dir: Path, settings: dict, samples: list[dict]) -> None:
-    """meta.json: settings and the sample index, merged with the samples already listed there
-    (so `--start` can extend a set)."""
+def write_meta(out_dir: Path, settings: dict, samples: list[dict], fmt: str = FORMAT,
+               version: int = FORMAT_VERSION, list_key: str = "samples") -> None:
+    """meta.json: settings and the index (`list_key`: samples, or a clip set's clips), merged with
+    the entries already listed there (so `--start` can extend a set)."""
     path = out_dir / "meta.json"
     merged: dict[str, dict] = {}
     if path.exists():
@@ -45,12 +46,11 @@ def write_meta(out_dir: Path, settings: dict, samples: list[dict]) -> None:
             old = json.loads(path.read_text())
         except ValueError:
             old = {}
-        if old.get("format") == FORMAT:
-            merged = {e["id"]: e for e in old.get("samples", [])}
+        if old.get("format") == fmt:
+            merged = {e["id"]: e for e in old.get(list_key, [])}
     merged.update({e["id"]: e for e in samples})
     entries = [merged[k] for k in sorted(merged)]
-    meta = {"format": FORMAT, "version": FORMAT_VERSION, **settings, "count": len(entries),
-            "samples": entries}
+    meta = {"format": fmt, "version": version, **settings, "count": len(entries), list_key: entries}
     tmp = out_dir / "meta.json.tmp"
     tmp.write_text(json.dumps(meta, indent=1))
     tmp.replace(out_dir / "meta.json")

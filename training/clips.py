@@ -28,6 +28,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from model.errors import UniK3DError
+from .csv_rows import write_rows
 from .dataset import load_sample
 
 FORMAT = "unik3d-synth-clips"
@@ -260,10 +261,4 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 def write_csv(path: str | Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    import csv
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: (f"{row[k]:.6g}" if isinstance(row.get(k), float) else row.get(k, ""))
-                             for k in COLUMNS})
+    write_rows(path, rows, COLUMNS)

@@ -24,7 +24,6 @@ comes first: it shows what the fusion and its vote lose on their own.
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 import time
@@ -34,6 +33,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from . import metrics
+from .csv_rows import write_rows
 from .dataset import SynthDataset
 from model.errors import UniK3DError
 
@@ -198,12 +198,7 @@ def format_table(results: Mapping[str, Mapping[str, Mapping[str, float]]]) -> st
 
 
 def write_csv(path: str | Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: (f"{row[k]:.6g}" if isinstance(row.get(k), float) else row.get(k, ""))
-                             for k in COLUMNS})
+    write_rows(path, rows, COLUMNS)
 
 
 # ------------------------------------------------------------------------------ plot (pillow)

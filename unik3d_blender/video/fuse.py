@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import AddonError
 from .project import CV_TO_LOCAL, frame_projector
-from .solve_scale import nearest_distance, sample_distance
+from .solve_scale import grid_distances, nearest_distance, sample_distance
 
 CONFIDENCE_FLOOR = float(np.exp(-8.0))  # the network clamps its log confidence at −8
 _BITS = 21                               # voxel index range per axis: ±2^20 voxels
@@ -49,6 +49,24 @@ def voxel_keys(index: np.ndarray) -> np.ndarray:
                          "voxel size")
     u = (index + _HALF).astype(np.int64)
     return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+def merge_voxels(keys: np.ndarray, sums: list[np.ndarray], new_keys: np.ndarray,
+                 new_sums: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Add one frame's per-voxel `new_sums` (sorted unique `new_keys`) into a grid's `sums`
+    (sorted unique `keys`): in place where the voxel is there, inserted at its sorted place where
+    it is new (no re-sort of the whole grid). Returns the grid's (keys, sums)."""
+    at = np.searchsorted(keys, new_keys)
+    known = at < len(keys)
+    known[known] = keys[at[known]] == new_keys[known]
+    hit, fresh = at[known], ~known
+    for total, add in zip(sums, new_sums):
+        total[hit] += add[known]
+    if fresh.any():
+        where = at[fresh]
+        keys = np.insert(keys, where, new_keys[fresh])
+        sums = [np.insert(total, where, add[fresh], axis=0) for total, add in zip(sums, new_sums)]
+    return keys, sums
 
 
 def voxel_index(keys: np.ndarray) -> np.ndarray:
@@ -129,25 +147,9 @@ class VoxelFusion:
         self.frames += 1
 
     def _merge(self, keys, w, wp, wc, n) -> None:
-        # Both key arrays are sorted and unique: voxels already there are added to in place,
-        # new ones inserted at their sorted places (no re-sort of the whole grid).
-        at = np.searchsorted(self.keys, keys)
-        known = at < len(self.keys)
-        known[known] = self.keys[at[known]] == keys[known]
-        hit, fresh = at[known], ~known
-        self.w[hit] += w[known]
-        self.wp[hit] += wp[known]
-        self.wc[hit] += wc[known]
-        self.n[hit] += n[known]
-        self.views[hit] += 1
-        if fresh.any():
-            where = at[fresh]
-            self.keys = np.insert(self.keys, where, keys[fresh])
-            self.w = np.insert(self.w, where, w[fresh])
-            self.wp = np.insert(self.wp, where, wp[fresh], axis=0)
-            self.wc = np.insert(self.wc, where, wc[fresh], axis=0)
-            self.n = np.insert(self.n, where, n[fresh])
-            self.views = np.insert(self.views, where, 1)
+        self.keys, (self.w, self.wp, self.wc, self.n, self.views) = merge_voxels(
+            self.keys, [self.w, self.wp, self.wc, self.n, self.views], keys,
+            [w, wp, wc, n, np.ones(len(keys), np.int32)])
 
     def points(self) -> np.ndarray:
         return self.wp.astype(np.float64) / self.w[:, None]
@@ -164,12 +166,7 @@ class VoxelFusion:
         project = frame_projector(local, rows, cols)
         if project is None:
             return False
-        dist = np.linalg.norm(local, axis=1)
-        bad = ~np.isfinite(dist) | (dist <= 0)
-        if valid is not None:
-            bad |= ~valid
-        dist[bad] = np.nan
-        dist = dist.reshape(len(rows), len(cols))
+        dist = grid_distances(local, (len(rows), len(cols)), valid)
         m = np.asarray(cam_to_world, np.float64)
         rel = (self.points() - m[:3, 3]) @ m[:3, :3]  # camera-local, Blender axes
         x, y, ahead = project(rel * CV_TO_LOCAL)

@@ -29,9 +29,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import AddonError
-from .fuse import voxel_index, voxel_keys, weights_from_confidence
+from .fuse import merge_voxels, voxel_index, voxel_keys, weights_from_confidence
 from .project import CV_TO_LOCAL, frame_projector
-from .solve_scale import nearest_distance, sample_distance
+from .solve_scale import grid_distances, nearest_distance, sample_distance
 
 TRUNCATION = 3.0  # band half-width in voxels: wide enough to absorb a few percent of depth noise
 
@@ -100,21 +100,8 @@ class SurfaceFusion:
         self.frames += 1
 
     def _merge(self, keys, w, wd, cw, wc) -> None:
-        at = np.searchsorted(self.keys, keys)
-        known = at < len(self.keys)
-        known[known] = self.keys[at[known]] == keys[known]
-        hit, fresh = at[known], ~known
-        self.w[hit] += w[known]
-        self.wd[hit] += wd[known]
-        self.cw[hit] += cw[known]
-        self.wc[hit] += wc[known]
-        if fresh.any():
-            where = at[fresh]
-            self.keys = np.insert(self.keys, where, keys[fresh])
-            self.w = np.insert(self.w, where, w[fresh])
-            self.wd = np.insert(self.wd, where, wd[fresh])
-            self.cw = np.insert(self.cw, where, cw[fresh])
-            self.wc = np.insert(self.wc, where, wc[fresh], axis=0)
+        self.keys, (self.w, self.wd, self.cw, self.wc) = merge_voxels(
+            self.keys, [self.w, self.wd, self.cw, self.wc], keys, [w, wd, cw, wc])
 
     def carve(self, cam_to_world: np.ndarray, local: np.ndarray, rows: np.ndarray, cols: np.ndarray,
               valid: np.ndarray | None = None, confidence: np.ndarray | None = None) -> bool:
@@ -124,18 +111,14 @@ class SurfaceFusion:
         project = frame_projector(local, rows, cols) if len(self.keys) else None
         if project is None:
             return False
-        dist = np.linalg.norm(local, axis=1)
-        bad = ~np.isfinite(dist) | (dist <= 0)
-        if valid is not None:
-            bad |= ~valid
-        dist[bad] = np.nan
         shape = (len(rows), len(cols))
-        weight = weights_from_confidence(confidence, len(dist)).reshape(shape)
+        dist = grid_distances(local, shape, valid)
+        weight = weights_from_confidence(confidence, dist.size).reshape(shape)
         m = np.asarray(cam_to_world, np.float64)
         centre = (voxel_index(self.keys) + 0.5) * self.voxel
         rel = (centre - m[:3, 3]) @ m[:3, :3]
         x, y, ahead = project(rel * CV_TO_LOCAL)
-        near, _ = nearest_distance(dist.reshape(shape), rows, cols, x, y)
+        near, _ = nearest_distance(dist, rows, cols, x, y)
         band = self.truncation * self.voxel
         with np.errstate(invalid="ignore"):
             # Free only when every neighbouring sample lies beyond the band (not across an edge).

@@ -48,10 +48,14 @@ class ScaleResult:
                 f"tracks, {self.markers} markers in {self.frames} frames)")
 
 
-def grid_distances(positions: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(gh, gw) distances of one frame's grid positions; NaN where the grid has no point."""
+def grid_distances(positions: np.ndarray, shape: tuple[int, int],
+                   valid: np.ndarray | None = None) -> np.ndarray:
+    """(gh, gw) distances of one frame's grid positions; NaN where the grid has no point (or
+    `valid`, per position, is False)."""
     d = np.linalg.norm(np.asarray(positions, np.float64).reshape(shape + (3,)), axis=-1)
     d[~np.isfinite(d) | (d <= 0)] = np.nan
+    if valid is not None:
+        d[~np.asarray(valid).reshape(shape)] = np.nan
     return d
 
 
@@ -65,19 +69,28 @@ def _bracket(coords: np.ndarray, samples: np.ndarray) -> tuple[np.ndarray, np.nd
     return i, (x - lo) / np.maximum(hi - lo, 1e-12)
 
 
+def _corners(dist: np.ndarray, rows: np.ndarray, cols: np.ndarray, x: np.ndarray, y: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the four grid distances around each image point (..., 4), their bilinear weights,
+    outside the picture) for points x right, y down in pixels from the top-left corner."""
+    x = np.asarray(x, np.float64) - 0.5  # pixel centres sit at +0.5
+    y = np.asarray(y, np.float64) - 0.5
+    outside = (x < -0.5) | (y < -0.5) | (x > cols[-1] + 0.5) | (y > rows[-1] + 0.5)
+    r, fr = _bracket(y, rows.astype(np.float64))
+    c, fc = _bracket(x, cols.astype(np.float64))
+    r1 = np.minimum(r + 1, len(rows) - 1)
+    c1 = np.minimum(c + 1, len(cols) - 1)
+    quad = np.stack([dist[r, c], dist[r, c1], dist[r1, c], dist[r1, c1]], -1)
+    weights = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], -1)
+    return quad, weights, outside
+
+
 def nearest_distance(dist: np.ndarray, rows: np.ndarray, cols: np.ndarray,
                      x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(smallest, largest) of the four grid distances around each image point (x right, y down,
     pixels from the top-left corner), NaN where none is valid or outside the picture: at a depth
     edge the point may belong to either side, so a vote needs the whole range."""
-    x = np.asarray(x, np.float64) - 0.5
-    y = np.asarray(y, np.float64) - 0.5
-    outside = (x < -0.5) | (y < -0.5) | (x > cols[-1] + 0.5) | (y > rows[-1] + 0.5)
-    r, _ = _bracket(y, rows.astype(np.float64))
-    c, _ = _bracket(x, cols.astype(np.float64))
-    r1 = np.minimum(r + 1, len(rows) - 1)
-    c1 = np.minimum(c + 1, len(cols) - 1)
-    quad = np.stack([dist[r, c], dist[r, c1], dist[r1, c], dist[r1, c1]], -1)
+    quad, _, outside = _corners(dist, rows, cols, x, y)
     lo, hi = np.fmin.reduce(quad, -1), np.fmax.reduce(quad, -1)
     lo[outside] = np.nan
     hi[outside] = np.nan
@@ -89,15 +102,7 @@ def sample_distance(dist: np.ndarray, rows: np.ndarray, cols: np.ndarray,
     """Distances at image points (x right, y down, in pixels from the top-left corner) from a
     grid of distances sampled at pixel `rows` × `cols`: bilinear on smooth surfaces, the nearest
     grid point across a depth edge, NaN outside the picture or where no neighbour is valid."""
-    x = np.asarray(x, np.float64) - 0.5  # pixel centres sit at +0.5
-    y = np.asarray(y, np.float64) - 0.5
-    outside = (x < -0.5) | (y < -0.5) | (x > cols[-1] + 0.5) | (y > rows[-1] + 0.5)
-    r, fr = _bracket(y, rows.astype(np.float64))
-    c, fc = _bracket(x, cols.astype(np.float64))
-    r1 = np.minimum(r + 1, len(rows) - 1)
-    c1 = np.minimum(c + 1, len(cols) - 1)
-    quad = np.stack([dist[r, c], dist[r, c1], dist[r1, c], dist[r1, c1]], -1)
-    weights = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], -1)
+    quad, weights, outside = _corners(dist, rows, cols, x, y)
     with np.errstate(invalid="ignore"):
         # fmax/fmin skip NaN (and stay quiet where all four are NaN).
         smooth = np.all(np.isfinite(quad), -1) & \
