@@ -286,3 +286,44 @@ def test_blender_42_fused_cloud_is_a_mesh_with_mesh_to_points(tmp_path):
     res = subprocess.run([str(py42), str(script), str(tmp_path / "w")], capture_output=True,
                          text=True, timeout=300, env=dict(os.environ, UNIK3D_ROOT=str(ROOT)))
     assert res.returncode == 0 and "OK 4.2" in res.stdout, res.stdout[-2000:] + res.stderr[-2000:]
+
+
+def test_chunks_combined_along_the_camera_fuse_with_their_colours(bpy_fresh, tmp_path):
+    """Two farm chunks along the tracked camera, combined on the command line: the combined shot
+    follows the camera again, and its fused cloud lies on the set in the set's own colours (the
+    chunks' colour records were joined, not lost)."""
+    from unik3d_blender import video_cli
+    truth = Truth(n=6)
+    movie = make_clip(tmp_path / "plate.mkv", n=truth.n)
+    scene = bpy.context.scene
+    from synth.tracked_shot import keyed_camera as keyed
+    keyed(scene, truth)
+    tracked = tmp_path / "tracked.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(tracked))
+    for frames in ([1, 2, 3], [4, 5, 6]):
+        bpy.ops.wm.open_mainfile(filepath=str(tracked))
+        uvideo.reconstruct_video(str(movie), frames, n_frames=truth.n, cache_dir=tmp_path / "c",
+                                 runner=truth_runner(truth), scene=bpy.context.scene,
+                                 along_camera="Tracked")
+    bad = video_cli.main(["--combine", str(tmp_path / "c"), "--open", str(tracked),
+                          "--along-camera", "Nope", "-o", str(tmp_path / "bad.blend")])
+    assert bad == 2 and not (tmp_path / "c" / "shot.json").exists()
+    out = tmp_path / "shot.blend"
+    rc = video_cli.main(["--combine", str(tmp_path / "c"), "--open", str(tracked), "--along-camera",
+                         "Tracked", "--fuse", "1", "--fuse-voxel", str(VOXEL), "-o", str(out)])
+    assert rc == 0
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    fused = next(o for o in bpy.data.objects if o.get("unik3d_fused_voxel") and o.type != "CAMERA"
+                 and not (o.type == "MESH" and len(o.data.polygons)))
+    pos = _cloud_positions(fused) if fused.type == "POINTCLOUD" else None
+    if pos is None:  # 4.2-style vertex mesh
+        co = np.zeros(len(fused.data.vertices) * 3)
+        fused.data.vertices.foreach_get("co", co)
+        pos = co.reshape(-1, 3)
+    assert len(pos) > 1000 and np.median(surface_distance(pos)) < 1e-3
+    col = np.zeros(len(pos) * 4, np.float32)
+    fused.data.attributes["Color"].data.foreach_get("color", col)
+    from unik3d_blender.materials import linear_to_srgb_u8
+    got = linear_to_srgb_u8(col.reshape(-1, 4)[:, :3])
+    inner = np.all(np.abs(pos * 2.0 % 1.0 - 0.5) < 0.4, 1)
+    assert np.mean(np.all(got[inner] == colour(pos[inner]), 1)) > 0.95

@@ -6,7 +6,8 @@
         [--stabilise off|scale|scale+lens]
         [--fuse EVERY [--fuse-voxel M] [--fuse-ply F.ply] [--fuse-mesh [--fuse-mesh-voxel M]]]
         -o SHOT.blend
-    python -m unik3d_blender --combine CACHE_DIR [--fuse EVERY ...] -o SHOT.blend
+    python -m unik3d_blender --combine CACHE_DIR [--open TRACKED.blend --along-camera NAME]
+        [--fuse EVERY ...] -o SHOT.blend
 
 Frame N is the N-th frame of the video (1-based, as Blender numbers a strip placed at frame 1)
 and the animation is keyed on the same frame numbers. The cache folder defaults to
@@ -322,13 +323,16 @@ def _run(args, out: Path, outputs: tuple[str, ...]) -> int:
 def _combine(args, out: Path, outputs: tuple[str, ...]) -> int:
     import bpy
     from .video.shot import build_from_cache, combine, load_meta
+    from .video.along import check_camera
     cache = Path(args.combine).resolve()
     if not cache.is_dir():
         return _fail(f"{args.combine}: cache folder not found")
+    check_camera(bpy.context.scene, args.along_camera)  # before anything is written
     meta_path = combine(cache)
     meta = load_meta(meta_path)
     scene = bpy.context.scene
-    objects = build_from_cache(meta_path, scene, blend_dir=None, outputs=outputs)
+    objects = build_from_cache(meta_path, scene, blend_dir=None, outputs=outputs,
+                               along_camera=args.along_camera)
     s = meta["settings"]
     w, h, _ = meta["grid"]
     video = s["video"] if isinstance(s["video"], str) else None

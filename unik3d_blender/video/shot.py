@@ -518,8 +518,13 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
 
 
 def build_from_cache(meta_path: str | os.PathLike, scene=None, blend_dir: str | None = None,
-                     outputs: tuple[str, ...] = ("mesh", "points", "camera")) -> dict:
-    """Objects for a cache made earlier (a combined shot, or a finished chunk); no worker."""
+                     outputs: tuple[str, ...] = ("mesh", "points", "camera"),
+                     along_camera: str | None = None) -> dict:
+    """Objects for a cache made earlier (a combined shot, or a finished chunk); no worker.
+    `along_camera`: the animated camera (its name in `scene`) the rig follows, as when the
+    chunks were reconstructed along it."""
+    scene = scene or bpy.context.scene
+    camera = along.check_camera(scene, along_camera)
     meta_path = Path(meta_path)
     meta = load_meta(meta_path)
     if not meta or not meta.get("grid") or not meta.get("records"):
@@ -535,8 +540,8 @@ def build_from_cache(meta_path: str | os.PathLike, scene=None, blend_dir: str | 
     cache = build.relative_path(str(pc2_path), blend_dir)
     objects = build.build_objects(meta.get("name") or meta_path.stem, grid, positions,
                                   _footprint_from_positions(grid, positions), texture, cache,
-                                  s["timeline"][0], s["step"], scene or bpy.context.scene,
-                                  outputs=outputs)
+                                  s["timeline"][0], s["step"], scene, outputs=outputs)
+    along.attach(objects["rig"], camera)
     cam = objects.get("camera")
     if cam is not None:
         for i, rec in enumerate(meta["records"][: head["samples"]]):
