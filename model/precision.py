@@ -9,7 +9,7 @@ ray field, the camera head and the final geometry stay fp32 (see `fp32_region`).
 from __future__ import annotations
 
 import sys
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from typing import Callable, ContextManager
 
@@ -85,8 +85,38 @@ class Plan:
 
     def autocast(self) -> ContextManager:
         if self.dtype is None:
-            return nullcontext()
+            # cuDNN convolutions default to TF32 (10-bit mantissa) for fp32 tensors: exact means
+            # IEEE fp32 there too.
+            return ieee_fp32() if self.device_type == "cuda" else nullcontext()
         return torch.autocast(device_type=self.device_type, dtype=self.dtype)
+
+
+def tf32_switches() -> list[tuple[object, str, object]]:
+    """(holder, attribute, value meaning IEEE fp32) for the CUDA matmul and cuDNN convolution
+    precision: torch's fp32_precision settings where this build has them, else allow_tf32."""
+    cudnn_conv = getattr(torch.backends.cudnn, "conv", None)
+    matmul = torch.backends.cuda.matmul
+    out = []
+    for holder, legacy in ((cudnn_conv, torch.backends.cudnn), (matmul, matmul)):
+        if holder is not None and isinstance(getattr(holder, "fp32_precision", None), str):
+            out.append((holder, "fp32_precision", "ieee"))
+        else:
+            out.append((legacy, "allow_tf32", False))
+    return out
+
+
+@contextmanager
+def ieee_fp32():
+    """CUDA matmuls and convolutions in IEEE fp32 inside; the previous settings restored after."""
+    switches = tf32_switches()
+    saved = [getattr(holder, name) for holder, name, _ in switches]
+    try:
+        for holder, name, value in switches:
+            setattr(holder, name, value)
+        yield
+    finally:
+        for (holder, name, _), value in zip(switches, saved):
+            setattr(holder, name, value)
 
 
 def plan(device: torch.device, precision: object = DEFAULT,

@@ -57,6 +57,21 @@ def test_plan_on_cpu_follows_the_bf16_capability():
     assert "\n" not in fallback.note
 
 
+def test_exact_on_cuda_turns_tf32_off_while_it_runs_and_restores_it():
+    # cuDNN runs fp32 convolutions in TF32 by default; exact must not. The switches are plain
+    # backend settings, so this runs on a machine without a GPU too.
+    plan = P.plan(torch.device("cuda"), "exact")
+    before = [getattr(holder, name) for holder, name, _ in P.tf32_switches()]
+    assert any(v in ("tf32", True) for v in before), before  # the default this guards against
+    with plan.autocast():
+        inside = [getattr(holder, name) for holder, name, _ in P.tf32_switches()]
+    assert all(v in ("ieee", False) for v in inside), inside
+    assert [getattr(holder, name) for holder, name, _ in P.tf32_switches()] == before
+    # CPU exact leaves them alone.
+    with P.plan(CPU, "exact").autocast():
+        assert [getattr(holder, name) for holder, name, _ in P.tf32_switches()] == before
+
+
 def test_native_bf16_reads_the_cpu_flags(monkeypatch):
     monkeypatch.setattr(P, "_cpuinfo_flags", lambda: {"avx2", "avx512f", "avx512_bf16"})
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
