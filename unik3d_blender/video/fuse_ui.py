@@ -47,6 +47,10 @@ class UNIK3D_OT_fuse_shot(Operator):
     def poll(cls, context):
         return any(c.get("unik3d_video_cache") for c in bpy.data.collections)
 
+    def invoke(self, context, event):
+        # Settings first (a mesh and a PLY are choices an artist makes before a long fuse).
+        return context.window_manager.invoke_props_dialog(self)
+
     def execute(self, context):
         coll = _shot_collection(context, self.shot)
         if coll is None or not coll.get("unik3d_video_cache"):
