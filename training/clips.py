@@ -15,9 +15,9 @@ Per clip and model (`clip_metrics`, the predictions of every frame given):
     compared with the clip's ground-truth scene cloud (scene_points.npz): accuracy (fused → GT
     nearest distance, mean and median), completeness (GT → fused), Chamfer (the mean of the two
     means), precision / recall / F-score at a distance threshold.
-CHOICE: the fused cloud is made of the pixels where the ground truth has a surface (not the sky,
-not outside a fisheye's image circle): the scene cloud is the surface those pixels saw, and there
-is nothing to compare a sky point with.
+The fused cloud is made only of the pixels where the ground truth has a surface (not the sky, not
+outside a fisheye's image circle): the scene cloud is the surface those pixels saw, and there is
+nothing to compare a sky point with (so a model's invented sky is not counted against it).
 """
 from __future__ import annotations
 
