@@ -178,6 +178,17 @@ def test_fused_mesh_voxel_defaults_to_the_spacing_of_the_rays(bpy_fresh, tmp_pat
     assert out2["mesh_voxel"] == 0.5
 
 
+def test_a_mesh_too_fine_for_the_set_is_refused_with_nothing_made(bpy_fresh, tmp_path, monkeypatch):
+    from unik3d_blender.video import fuse_mesh
+    truth = Truth(n=3)
+    scene, summary = _shot(tmp_path, truth)
+    monkeypatch.setattr(fuse_mesh, "MAX_VOXELS", 1000)  # stands for a set far larger than memory
+    before = _scene_counts()
+    with pytest.raises(AddonError, match="more than 1,000 voxels of 0.050 m after 1 frames; use a larger"):
+        shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=VOXEL, mesh=True, mesh_voxel=VOXEL)
+    assert _scene_counts() == before
+
+
 def test_colour_is_weighted_by_confidence():
     f = fuse.VoxelFusion(0.1)
     pts = np.array([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05]])

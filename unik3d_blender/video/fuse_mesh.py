@@ -34,6 +34,9 @@ from .project import CV_TO_LOCAL, frame_projector
 from .solve_scale import grid_distances, nearest_distance, sample_distance
 
 TRUNCATION = 3.0  # band half-width in voxels: wide enough to absorb a few percent of depth noise
+# About 1.2 GB of sums: past this the voxel is too small for the set (a long outdoor shot with a
+# centimetre voxel), and a clear refusal beats Blender running out of memory.
+MAX_VOXELS = 40_000_000
 
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
 # The cube's 12 edges as pairs of corner numbers (corner = 4·i + 2·j + k).
@@ -98,6 +101,10 @@ class SurfaceFusion:
                 np.stack([np.bincount(vox, wcol * col[pix, k], m) for k in range(3)], 1) * per[:, None])
         self._merge(keys, *sums)
         self.frames += 1
+        if len(self.keys) > MAX_VOXELS:
+            raise AddonError(f"fuse mesh: the set needs more than {MAX_VOXELS:,} voxels of "
+                             f"{self.voxel:.3f} m after {self.frames} frames; use a larger mesh voxel "
+                             "or fuse fewer frames")
 
     def _merge(self, keys, w, wd, cw, wc) -> None:
         self.keys, (self.w, self.wd, self.cw, self.wc) = merge_voxels(
