@@ -58,13 +58,24 @@ class UNIK3D_OT_fuse_shot(Operator):
             return {'CANCELLED'}
         meta = Path(coll["unik3d_video_cache"]).with_suffix(".json")
         ply = bpy.path.abspath(self.ply_path) if self.ply_path else None
+        wm = context.window_manager
+        # Two passes over the chosen frames: the mouse-cursor progress counts both.
+        wm.progress_begin(0, 2 * max(1, int(coll.get("unik3d_frames_done", 1))))
+        done = [0]
+
+        def on_frame(_stage: str, _index: int) -> None:
+            done[0] += 1
+            wm.progress_update(done[0] * self.every)
+
         try:
             out = shot_cloud.fuse_shot(meta, context.scene, every=self.every, voxel=self.voxel,
                                        ply_path=ply, mesh=self.use_mesh,
-                                       mesh_voxel=self.mesh_voxel or None)
+                                       mesh_voxel=self.mesh_voxel or None, on_frame=on_frame)
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
+        finally:
+            wm.progress_end()
         self.report({'INFO'}, f"UniK3D: {out['points']} points from {out['frames']} frames "
                               f"({out['dropped']} voxels dropped as inconsistent)"
                               + (f"; mesh of {len(out['mesh'].data.polygons)} faces at "
