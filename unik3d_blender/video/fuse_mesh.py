@@ -81,14 +81,14 @@ class SurfaceFusion:
         # Half-voxel steps along the ray, so no voxel the band crosses is skipped.
         offsets = np.arange(-band, band + 1e-9, 0.5 * self.voxel)
         t = dist[:, None] + offsets[None, :]
-        ahead = t > 0
-        pix = np.nonzero(ahead)[0]
-        pos = origin + dirs[pix] * t[ahead][:, None]
-        index = np.floor(pos / self.voxel).astype(np.int64)
-        keys, first = np.unique(voxel_keys(index), return_inverse=True)
-        # Each voxel is scored once per pixel that crosses it, at its own centre.
-        _, at = np.unique(first * len(dist) + pix, return_index=True)
-        vox, pix = first[at], pix[at]
+        pos = origin + dirs[:, None, :] * t[..., None]
+        sample = voxel_keys(np.floor(pos.reshape(-1, 3) / self.voxel).astype(np.int64)).reshape(t.shape)
+        # Each voxel is scored once per pixel that crosses it, at its own centre. A straight ray
+        # never comes back to a voxel it left, so its repeats are consecutive samples.
+        keep = t > 0
+        keep[:, 1:] &= (sample[:, 1:] != sample[:, :-1]) | ~keep[:, :-1]
+        pix = np.nonzero(keep)[0]
+        keys, vox = np.unique(sample[keep], return_inverse=True)
         centre = (voxel_index(keys)[vox] + 0.5) * self.voxel
         sdf = dist[pix] - np.linalg.norm(centre - origin, axis=1)
         sdf = np.clip(sdf, -band, band)
