@@ -2,9 +2,10 @@
 frame's rays are one, otherwise through the frame's own grid of rays. Pure numpy (no bpy).
 
 The ray-grid projection finds, for each direction, the grid position whose (bilinearly
-interpolated) ray points that way: a coarse search over a subsampled grid, then a few Gauss-Newton
-steps in grid coordinates. It needs no lens model, so fisheyes, panoramas and the network's own
-distortions project as they were predicted. A direction no ray of the frame comes close to
+interpolated) ray points that way: a start looked up on a cube map of directions (each cell holds
+its nearest ray of a subsampled grid), then a few Gauss-Newton steps in grid coordinates. It needs
+no lens model, so fisheyes, panoramas and the network's own distortions project as they were
+predicted. A direction no ray of the frame comes close to
 (outside a fisheye's circle, behind a pinhole) does not project.
 """
 from __future__ import annotations
@@ -16,7 +17,10 @@ import numpy as np
 
 Projector = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 COARSE_RAYS = 1024   # rays of the subsampled grid the search starts from
-STEPS = 5            # Gauss-Newton steps
+CUBE_CELLS = 64      # per cube-map face side: the table a query starts from (1.4° cells)
+STEPS = 5            # Gauss-Newton steps filling that table
+QUERY_STEPS = 2      # and from its cell to a query's answer
+CHUNK = 1 << 17      # directions refined at a time
 TOLERANCE = 0.1      # of a grid cell's angle: how close the found ray must be
 CV_TO_LOCAL = np.array([1.0, -1.0, -1.0])
 
@@ -57,67 +61,113 @@ def grid_rays(local: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarr
         return np.where(n > 0, p / n, np.nan)
 
 
-def _bilinear(rays: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    gh, gw = rays.shape[:2]
+def _pack(rays: np.ndarray) -> np.ndarray:
+    """(gh, gw, 4) float32: the ray where the grid has one (else 0) and a 1/0 'has a ray'."""
+    known = np.isfinite(rays).all(axis=2, keepdims=True)
+    return np.concatenate([np.where(known, rays, 0.0), known], axis=2).astype(np.float32)
+
+
+def _bilinear(packed: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The unit ray at grid position (u, v), bilinear over the corners that have a ray (the rest
+    reweighted, so the cells along a fisheye's circle still interpolate); NaN where none has."""
+    gh, gw = packed.shape[:2]
     c = np.clip(np.floor(u).astype(np.int64), 0, max(gw - 2, 0))
     r = np.clip(np.floor(v).astype(np.int64), 0, max(gh - 2, 0))
     c1, r1 = np.minimum(c + 1, gw - 1), np.minimum(r + 1, gh - 1)
-    fu, fv = (u - c)[:, None], (v - r)[:, None]
-    out = np.zeros((len(u), 3))
-    # Corners without a ray (outside a fisheye's circle) are left out and the rest reweighted, so
-    # the cells along the circle's edge still interpolate.
-    for ray, w in ((rays[r, c], (1 - fv) * (1 - fu)), (rays[r, c1], (1 - fv) * fu),
-                   (rays[r1, c], fv * (1 - fu)), (rays[r1, c1], fv * fu)):
-        known = np.isfinite(ray).all(axis=1, keepdims=True)
-        out += np.where(known, ray, 0.0) * np.where(known, w, 0.0)
+    fu, fv = (u - c).astype(np.float32)[:, None], (v - r).astype(np.float32)[:, None]
+    out = ((1 - fv) * ((1 - fu) * packed[r, c] + fu * packed[r, c1])
+           + fv * ((1 - fu) * packed[r1, c] + fu * packed[r1, c1]))[:, :3].astype(np.float64)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(norm > 0, out / norm, np.nan)
 
 
+def _gauss_newton(packed: np.ndarray, d: np.ndarray, u: np.ndarray, v: np.ndarray, steps: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v) refined so the grid's ray there points along d, and whether it does (within
+    TOLERANCE of a cell's angle)."""
+    gh, gw = packed.shape[:2]
+    h = 0.5
+    for _ in range(steps):
+        r0 = _bilinear(packed, u, v)
+        ju = (_bilinear(packed, np.minimum(u + h, gw - 1), v) - _bilinear(packed, np.maximum(u - h, 0), v)) / (2 * h)
+        jv = (_bilinear(packed, u, np.minimum(v + h, gh - 1)) - _bilinear(packed, u, np.maximum(v - h, 0))) / (2 * h)
+        e = d - r0
+        # 2×2 normal equations per point: [ju jv]ᵀ[ju jv] δ = [ju jv]ᵀ e.
+        a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
+        p, q = (ju * e).sum(1), (jv * e).sum(1)
+        det = a * c - b * b
+        with np.errstate(invalid="ignore", divide="ignore"):
+            du = np.where(np.abs(det) > 1e-18, (c * p - b * q) / det, 0.0)
+            dv = np.where(np.abs(det) > 1e-18, (a * q - b * p) / det, 0.0)
+        du, dv = np.nan_to_num(np.clip(du, -4, 4)), np.nan_to_num(np.clip(dv, -4, 4))
+        u, v = np.clip(u + du, 0, gw - 1), np.clip(v + dv, 0, gh - 1)
+    found = _bilinear(packed, u, v)
+    cell = np.maximum(np.linalg.norm(_bilinear(packed, np.minimum(u + 1, gw - 1), v) - found, axis=1),
+                      np.linalg.norm(_bilinear(packed, u, np.minimum(v + 1, gh - 1)) - found, axis=1))
+    with np.errstate(invalid="ignore"):
+        ok = np.linalg.norm(found - d, axis=1) <= TOLERANCE * np.maximum(cell, 1e-9)
+    return u, v, ok
+
+
+def _cube_bins(d: np.ndarray, k: int) -> np.ndarray:
+    """The cell of each unit direction on a cube map of 6 × k × k cells (any direction)."""
+    major = np.argmax(np.abs(d), axis=1)
+    rows = np.arange(len(d))
+    m = d[rows, major]
+    others = np.stack([d[rows, (major + 1) % 3], d[rows, (major + 2) % 3]], 1) / np.abs(m)[:, None]
+    ij = np.clip(((others + 1.0) * 0.5 * k).astype(np.int64), 0, k - 1)
+    return ((major * 2 + (m > 0)) * k + ij[:, 0]) * k + ij[:, 1]
+
+
+def _cube_centres(k: int) -> np.ndarray:
+    """Unit directions of the cube map's cell centres, in `_cube_bins` order."""
+    t = (np.arange(k) + 0.5) / k * 2.0 - 1.0
+    a, b = np.meshgrid(t, t, indexing="ij")
+    out = np.zeros((3, 2, k, k, 3))
+    for major in range(3):
+        for positive in (0, 1):
+            face = out[major, positive]
+            face[..., major] = 1.0 if positive else -1.0
+            face[..., (major + 1) % 3] = a
+            face[..., (major + 2) % 3] = b
+    flat = out.reshape(-1, 3)
+    return flat / np.linalg.norm(flat, axis=1, keepdims=True)
+
+
 def ray_grid_projector(rays: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> Projector:
     """Projection through a (gh, gw, 3) grid of unit rays sampled at pixel `rows` × `cols`."""
     gh, gw = rays.shape[:2]
-    step = max(1, int(round(np.sqrt(gh * gw / COARSE_RAYS))))
-    coarse = rays[::step, ::step]
-    cr, cc = np.meshgrid(np.arange(0, gh, step), np.arange(0, gw, step), indexing="ij")
-    flat = coarse.reshape(-1, 3)
-    known = np.isfinite(flat).all(axis=1)
-    flat, cr, cc = flat[known], cr.reshape(-1)[known], cc.reshape(-1)[known]
+    packed = _pack(rays)
     col_px, row_px = cols.astype(np.float64) + 0.5, rows.astype(np.float64) + 0.5
+    step = max(1, int(round(np.sqrt(gh * gw / COARSE_RAYS))))
+    cr, cc = np.meshgrid(np.arange(0, gh, step), np.arange(0, gw, step), indexing="ij")
+    coarse = rays[::step, ::step].reshape(-1, 3)
+    known = np.isfinite(coarse).all(axis=1)
+    coarse, cr, cc = coarse[known], cr.reshape(-1)[known], cc.reshape(-1)[known]
+    table = None
+    if len(coarse):
+        # Once per frame: the grid position of every cube-map cell's centre (from its nearest
+        # coarse ray, refined), so a query starts next to its answer and needs few steps.
+        centres = _cube_centres(CUBE_CELLS)
+        best = np.argmax(centres @ coarse.T, axis=1)
+        tu, tv, _ = _gauss_newton(packed, centres, cc[best].astype(np.float64),
+                                  cr[best].astype(np.float64), STEPS)
+        table = (tu, tv)
 
     def project(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         d = np.asarray(points, np.float64)
         d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
         n = len(d)
-        if not len(flat) or not n:
-            return np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, bool)
-        best = np.argmax(d @ flat.T, axis=1)
-        u, v = cc[best].astype(np.float64), cr[best].astype(np.float64)
-        h = 0.5
-        for _ in range(STEPS):
-            r0 = _bilinear(rays, u, v)
-            ju = (_bilinear(rays, np.minimum(u + h, gw - 1), v)
-                  - _bilinear(rays, np.maximum(u - h, 0), v)) / (2 * h)
-            jv = (_bilinear(rays, u, np.minimum(v + h, gh - 1))
-                  - _bilinear(rays, u, np.maximum(v - h, 0))) / (2 * h)
-            e = d - r0
-            # 2×2 normal equations per point: [ju jv]ᵀ[ju jv] δ = [ju jv]ᵀ e.
-            a, b, c = (ju * ju).sum(1), (ju * jv).sum(1), (jv * jv).sum(1)
-            p, q = (ju * e).sum(1), (jv * e).sum(1)
-            det = a * c - b * b
-            with np.errstate(invalid="ignore", divide="ignore"):
-                du = np.where(np.abs(det) > 1e-18, (c * p - b * q) / det, 0.0)
-                dv = np.where(np.abs(det) > 1e-18, (a * q - b * p) / det, 0.0)
-            du, dv = np.nan_to_num(np.clip(du, -4, 4)), np.nan_to_num(np.clip(dv, -4, 4))
-            u, v = np.clip(u + du, 0, gw - 1), np.clip(v + dv, 0, gh - 1)
-        found = _bilinear(rays, u, v)
-        cell = np.linalg.norm(_bilinear(rays, np.minimum(u + 1, gw - 1), v) - found, axis=1)
-        cell = np.maximum(cell, np.linalg.norm(_bilinear(rays, u, np.minimum(v + 1, gh - 1)) - found, axis=1))
-        with np.errstate(invalid="ignore"):
-            ok = np.linalg.norm(found - d, axis=1) <= TOLERANCE * np.maximum(cell, 1e-9)
-        x = np.interp(u, np.arange(gw), col_px)
-        y = np.interp(v, np.arange(gh), row_px)
+        x, y, ok = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, bool)
+        if table is None:
+            return x, y, ok
+        finite = np.flatnonzero(np.isfinite(d).all(axis=1))
+        for lo in range(0, len(finite), CHUNK):  # bounded temporaries on a big voxel grid
+            idx = finite[lo:lo + CHUNK]
+            cell = _cube_bins(d[idx], CUBE_CELLS)
+            u, v, good = _gauss_newton(packed, d[idx], table[0][cell], table[1][cell], QUERY_STEPS)
+            x[idx], y[idx], ok[idx] = np.interp(u, np.arange(gw), col_px), np.interp(v, np.arange(gh), row_px), good
         return x, y, ok
 
     return project
