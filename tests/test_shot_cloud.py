@@ -244,14 +244,14 @@ def test_operator_fuses_the_active_shot(bpy_fresh, tmp_path):
 
 
 _BLENDER42_FUSE = r'''
-import os, sys
-sys.path.insert(0, os.environ["UNIK3D_ROOT"])
+import json, os, sys
+sys.path.insert(0, sys.argv[1])
 import numpy as np, bpy
 from mathutils import Matrix
 from synth.moving_set import Truth, surface_distance, truth_runner
 from unik3d_blender import video as uv
 from unik3d_blender.video import shot_cloud
-tmp = sys.argv[1]
+tmp = sys.argv[2]
 os.makedirs(tmp + "/seq", exist_ok=True)
 truth = Truth(n=3)
 for k in range(1, 4):  # this venv has no PIL or PyAV: Blender writes the plate
@@ -281,22 +281,13 @@ assert n == out["points"] and np.median(surface_distance(pos.reshape(-1, 3))) < 
 surf = out["mesh"].data
 co = np.zeros(len(surf.vertices) * 3); surf.vertices.foreach_get("co", co)
 assert len(surf.polygons) > 100 and np.median(surface_distance(co.reshape(-1, 3))) < 0.01
-print("OK", bpy.app.version_string, n)
+print("RESULT " + json.dumps({"version": bpy.app.version_string, "points": n}))
 '''
 
 
-def test_blender_42_fused_cloud_is_a_mesh_with_mesh_to_points(tmp_path):
-    import os
-    import subprocess
-    from tests.test_video_blender import ROOT
-    py42 = ROOT / ".venv42" / "bin" / "python"
-    if not py42.exists():
-        pytest.skip("no .venv42 (run scripts/setup42.sh)")
-    script = tmp_path / "fuse42.py"
-    script.write_text(_BLENDER42_FUSE)
-    res = subprocess.run([str(py42), str(script), str(tmp_path / "w")], capture_output=True,
-                         text=True, timeout=300, env=dict(os.environ, UNIK3D_ROOT=str(ROOT)))
-    assert res.returncode == 0 and "OK 4.2" in res.stdout, res.stdout[-2000:] + res.stderr[-2000:]
+def test_blender_42_fused_cloud_is_a_mesh_with_mesh_to_points(tmp_path, run42):
+    out = run42(_BLENDER42_FUSE, str(tmp_path / "w"))
+    assert out["version"].startswith("4.2") and out["points"] > 1000
 
 
 def test_chunks_combined_along_the_camera_fuse_with_their_colours(bpy_fresh, tmp_path):

@@ -509,12 +509,12 @@ def test_modal_run_cancels_by_killing_the_worker_and_resumes(bpy_fresh, tmp_path
 
 
 _BLENDER42_SCRIPT = r'''
-import os, sys
-sys.path.insert(0, os.environ["UNIK3D_ROOT"])
+import json, os, sys
+sys.path.insert(0, sys.argv[1])
 import numpy as np, bpy
 from unik3d_blender import video as uv
 from unik3d_blender.video.grid import Grid
-tmp = sys.argv[1]
+tmp = sys.argv[2]
 os.makedirs(tmp + "/seq", exist_ok=True)
 
 def img(k, w=64, h=48):
@@ -565,20 +565,13 @@ for t in range(6, 10):
     assert err < 1e-6, (t, err)
 kinds = sorted(i.object.type for i in dg.object_instances if i.is_instance)
 assert kinds == ["POINTCLOUD"], kinds
-print("OK", bpy.app.version_string)
+print("RESULT " + json.dumps({"version": bpy.app.version_string}))
 '''
 
 
-def test_blender_42_image_sequence_shot(tmp_path):
+def test_blender_42_image_sequence_shot(tmp_path, run42):
     """Blender 4.2 LTS (`.venv42`, scripts/setup42.sh): `sequences` API, GN point cloud, exact."""
-    py42 = ROOT / ".venv42" / "bin" / "python"
-    if not py42.exists():
-        pytest.skip("no .venv42 (run scripts/setup42.sh)")
-    script = tmp_path / "shot42.py"
-    script.write_text(_BLENDER42_SCRIPT)
-    res = subprocess.run([str(py42), str(script), str(tmp_path / "w")], capture_output=True, text=True,
-                         timeout=300, env=dict(os.environ, UNIK3D_ROOT=str(ROOT)))
-    assert res.returncode == 0 and "OK 4.2" in res.stdout, res.stdout[-2000:] + res.stderr[-2000:]
+    assert run42(_BLENDER42_SCRIPT, str(tmp_path / "w"))["version"].startswith("4.2")
 
 
 def test_default_cache_sits_next_to_the_saved_blend(bpy_fresh, clip, tmp_path):
