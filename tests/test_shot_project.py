@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from unik3d_blender import lens
-from unik3d_blender.video.grid import Grid
-from unik3d_blender.video.project import CV_TO_LOCAL, frame_projector
+from unik3d_blender.video.grid import CV_TO_LOCAL, Grid
+from unik3d_blender.video.project import frame_projector
 
 FISHEYE = {"type": "PANO", "panorama_type": "FISHEYE_EQUIDISTANT", "sensor_fit": "AUTO",
            "sensor_width": 36.0, "sensor_height": 24.0, "fisheye_fov": np.radians(200.0),

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import AddonError
-from .project import CV_TO_LOCAL, frame_projector
+from .grid import CV_TO_LOCAL
+from .project import frame_projector
 from .solve_scale import grid_distances, nearest_distance, sample_distance
 
 CONFIDENCE_FLOOR = float(np.exp(-8.0))  # the network clamps its log confidence at −8

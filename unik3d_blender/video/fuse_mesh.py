@@ -30,7 +30,8 @@ import numpy as np
 
 from ..errors import AddonError
 from .fuse import merge_voxels, voxel_index, voxel_keys, weights_from_confidence
-from .project import CV_TO_LOCAL, frame_projector
+from .grid import CV_TO_LOCAL
+from .project import frame_projector
 from .solve_scale import grid_distances, nearest_distance, sample_distance
 
 TRUNCATION = 3.0  # band half-width in voxels: wide enough to absorb a few percent of depth noise

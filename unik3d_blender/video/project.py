@@ -14,6 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+from .grid import CV_TO_LOCAL
+
 
 Projector = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 COARSE_RAYS = 1024   # rays of the subsampled grid the search starts from
@@ -22,7 +24,6 @@ STEPS = 5            # Gauss-Newton steps filling that table
 QUERY_STEPS = 2      # and from its cell to a query's answer
 CHUNK = 1 << 17      # directions refined at a time
 TOLERANCE = 0.1      # of a grid cell's angle: how close the found ray must be
-CV_TO_LOCAL = np.array([1.0, -1.0, -1.0])
 
 
 def fit_pinhole_grid(local: np.ndarray, rows: np.ndarray, cols: np.ndarray

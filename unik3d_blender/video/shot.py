@@ -32,7 +32,7 @@ import bpy
 from ..camera_fit import fit_pinhole
 from ..errors import AddonError
 from . import along, attrs, build, pc2
-from .grid import DEFAULT_MAX_VERTICES, Grid, auto_stride
+from .grid import CV_TO_LOCAL, DEFAULT_MAX_VERTICES, Grid, auto_stride
 from .strip import Source
 
 META_VERSION = 1
@@ -405,7 +405,7 @@ def lens_note(summary: dict) -> str:
 def _footprint_from_positions(grid: Grid, positions: np.ndarray) -> np.ndarray:
     """Footprint from cached positions (when the rays are gone): their directions are the rays."""
     gh, gw = grid.shape
-    p = positions.reshape(gh, gw, 3) * np.array([1, -1, -1], np.float32)
+    p = positions.reshape(gh, gw, 3) * CV_TO_LOCAL
     norm = np.linalg.norm(p, axis=-1, keepdims=True)
     rays = np.where(norm > 0, p / np.maximum(norm, 1e-12), 0.0)
     # Neighbours on the grid are already `stride` pixels apart.

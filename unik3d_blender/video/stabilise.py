@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .project import CV_TO_LOCAL, frame_projector
+from .grid import CV_TO_LOCAL
+from .project import frame_projector
 from .solve_scale import sample_distance
 
 MODES = ("off", "scale", "scale+lens")
