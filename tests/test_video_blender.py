@@ -412,9 +412,9 @@ def _cli(args: list[str], cwd: Path, module: str = "unik3d_blender.video_cli") -
     (["{clip}", "--frames", "x"], "expected A-B"),
     (["--combine", "{tmp}/none"], "cache folder not found"),
     (["{clip}", "--frames", "1-3", "--step", "0"], "--step 0"),
-    (["{clip}", "--frames", "1-3", "--fuse", "0"], "--fuse 0: must be 1 or more"),
+    (["{clip}", "--frames", "1-3", "--fuse", "0"], "fuse: every 0: must be 1 or more"),
     (["{clip}", "--frames", "1-3", "--fuse-mesh"], "--fuse-mesh needs --fuse EVERY"),
-    (["{clip}", "--frames", "1-3", "--fuse", "1", "--fuse-voxel", "-1"], "--fuse-voxel -1.0: must be more"),
+    (["{clip}", "--frames", "1-3", "--fuse", "1", "--fuse-voxel", "-1"], "voxel size -1.0 must be more"),
     (["{clip}", "--frames", "1-3", "--fuse", "1", "--fuse-ply", "{tmp}/no/f.ply"], "does not exist"),
 ])
 @pytest.mark.parametrize("module", ["unik3d_blender.video_cli", "unik3d_blender"])

@@ -133,15 +133,12 @@ def _check_fuse(args) -> str | None:
                                      ("--fuse-mesh-voxel", args.fuse_mesh_voxel)) if value is not None]
     if args.fuse is None:
         return f"{used[0]} needs --fuse EVERY" if used else None
-    if args.fuse < 1:
-        return f"--fuse {args.fuse}: must be 1 or more"
-    for name, value in (("--fuse-voxel", args.fuse_voxel), ("--fuse-mesh-voxel", args.fuse_mesh_voxel)):
-        if value is not None and not value > 0:
-            return f"{name} {value}: must be more than 0 m"
-    if args.fuse_ply:
-        folder = os.path.dirname(os.path.abspath(args.fuse_ply))
-        if not os.path.isdir(folder):
-            return f"--fuse-ply {args.fuse_ply}: folder {folder} does not exist"
+    from .video import shot_cloud
+    try:
+        shot_cloud.check_options(args.fuse, args.fuse_voxel if args.fuse_voxel is not None
+                                 else shot_cloud.DEFAULT_VOXEL, args.fuse_mesh_voxel, args.fuse_ply)
+    except AddonError as exc:
+        return str(exc)
     return None
 
 
@@ -221,13 +218,13 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"--outputs {args.outputs!r}: choose from mesh, points, camera")
     if args.step < 1:
         return _fail(f"--step {args.step}: must be 1 or more")
-    problem = _check_fuse(args)
-    if problem:
-        return _fail(problem)
     try:
         import bpy
     except ImportError:
         return _fail("bpy is not available: run with Blender's Python or install the bpy module")
+    problem = _check_fuse(args)
+    if problem:
+        return _fail(problem)
     try:
         if args.open:
             if not os.path.isfile(args.open):

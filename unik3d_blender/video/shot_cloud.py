@@ -36,6 +36,20 @@ DEFAULT_TOLERANCE = 0.03  # relative distance within which two frames agree
 MESH_FOOTPRINTS = 1.5
 
 
+def check_options(every: int, voxel: float, mesh_voxel: float | None = None,
+                  ply_path: str | os.PathLike | None = None) -> None:
+    """One line (AddonError) for a fuse setting that cannot work; the CLI asks before its run."""
+    if int(every) < 1:
+        raise AddonError(f"fuse: every {every}: must be 1 or more")
+    if not voxel > 0:
+        raise AddonError(f"fuse: voxel size {voxel} must be more than 0 m")
+    if mesh_voxel is not None and not mesh_voxel > 0:
+        raise AddonError(f"fuse: mesh voxel size {mesh_voxel} must be more than 0 m")
+    if ply_path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(ply_path))):
+        raise AddonError(f"{ply_path}: folder {os.path.dirname(os.path.abspath(ply_path))} does "
+                         "not exist")
+
+
 def _rig_pose(rig, scene, t: int) -> np.ndarray:
     scene.frame_set(int(t))
     ev = rig.evaluated_get(bpy.context.evaluated_depsgraph_get())
@@ -57,15 +71,7 @@ def fuse_shot(meta_path: str | os.PathLike, scene=None, *, every: int = DEFAULT_
     input raises AddonError (one line) before anything is created.
     """
     scene = scene or bpy.context.scene
-    if int(every) < 1:
-        raise AddonError(f"fuse: every {every}: must be 1 or more")
-    if not voxel > 0:
-        raise AddonError(f"fuse: voxel size {voxel} must be more than 0 m")
-    if mesh_voxel is not None and not mesh_voxel > 0:
-        raise AddonError(f"fuse: mesh voxel size {mesh_voxel} must be more than 0 m")
-    if ply_path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(ply_path))):
-        raise AddonError(f"{ply_path}: folder {os.path.dirname(os.path.abspath(ply_path))} does "
-                         "not exist")
+    check_options(every, voxel, mesh_voxel, ply_path)
     meta_path = Path(meta_path)
     meta = shot.load_meta(meta_path)
     if not meta or not meta.get("grid") or not meta.get("records"):
