@@ -36,46 +36,29 @@ def _ray_aov(tree) -> None:
     tree.links.new(neg.outputs["Vector"], aov.inputs["Color"])
 
 
+# Texture kinds built from one node: (node type, input defaults, the output that mixes colours).
+_SIMPLE_TEXTURES = {
+    "checker": ("ShaderNodeTexChecker", {"Scale": 1.0, "Color1": (1, 1, 1, 1), "Color2": (0, 0, 0, 1)},
+                "Color"),
+    "brick": ("ShaderNodeTexBrick", {"Scale": 1.0, "Color1": (1, 1, 1, 1), "Color2": (0.7, 0.7, 0.7, 1),
+                                     "Mortar": (0, 0, 0, 1)}, "Color"),
+    "noise": ("ShaderNodeTexNoise", {"Scale": 1.5, "Detail": 4.0}, "Fac"),
+    "wave": ("ShaderNodeTexWave", {"Scale": 0.5, "Distortion": 2.0}, "Fac"),
+    "voronoi": ("ShaderNodeTexVoronoi", {"Scale": 1.0}, "Distance"),
+    "magic": ("ShaderNodeTexMagic", {"Scale": 0.5}, "Fac"),
+}
+
+
 def _texture(tree, kind: str, vector):
     """A texture node whose factor output mixes the object's two colours."""
     nodes, links = tree.nodes, tree.links
-    if kind == "checker":
-        tex = nodes.new("ShaderNodeTexChecker")
-        tex.inputs["Scale"].default_value = 1.0
-        tex.inputs["Color1"].default_value = (1, 1, 1, 1)
-        tex.inputs["Color2"].default_value = (0, 0, 0, 1)
+    if kind in _SIMPLE_TEXTURES:
+        node_type, defaults, output = _SIMPLE_TEXTURES[kind]
+        tex = nodes.new(node_type)
+        for name, value in defaults.items():
+            tex.inputs[name].default_value = value
         links.new(vector, tex.inputs["Vector"])
-        return tex.outputs["Color"]
-    if kind == "brick":
-        tex = nodes.new("ShaderNodeTexBrick")
-        tex.inputs["Scale"].default_value = 1.0
-        tex.inputs["Color1"].default_value = (1, 1, 1, 1)
-        tex.inputs["Color2"].default_value = (0.7, 0.7, 0.7, 1)
-        tex.inputs["Mortar"].default_value = (0, 0, 0, 1)
-        links.new(vector, tex.inputs["Vector"])
-        return tex.outputs["Color"]
-    if kind == "noise":
-        tex = nodes.new("ShaderNodeTexNoise")
-        tex.inputs["Scale"].default_value = 1.5
-        tex.inputs["Detail"].default_value = 4.0
-        links.new(vector, tex.inputs["Vector"])
-        return tex.outputs["Fac"]
-    if kind == "wave":
-        tex = nodes.new("ShaderNodeTexWave")
-        tex.inputs["Scale"].default_value = 0.5
-        tex.inputs["Distortion"].default_value = 2.0
-        links.new(vector, tex.inputs["Vector"])
-        return tex.outputs["Fac"]
-    if kind == "voronoi":
-        tex = nodes.new("ShaderNodeTexVoronoi")
-        tex.inputs["Scale"].default_value = 1.0
-        links.new(vector, tex.inputs["Vector"])
-        return tex.outputs["Distance"]
-    if kind == "magic":
-        tex = nodes.new("ShaderNodeTexMagic")
-        tex.inputs["Scale"].default_value = 0.5
-        links.new(vector, tex.inputs["Vector"])
-        return tex.outputs["Fac"]
+        return tex.outputs[output]
     if kind == "stripes":
         # Sharp straight stripes along x: the straight lines a lens bends.
         sep = nodes.new("ShaderNodeSeparateXYZ")
