@@ -22,6 +22,21 @@ ALL_OUTPUTS = choices.values(choices.OUTPUTS)
 # reads 8/16-bit images only, so these are refused by name instead of failing inside the worker.
 FLOAT_IMAGE_EXTENSIONS = (".exr", ".hdr")
 
+# A rig's scale factor: the model's metric scale is off by a few times at worst, and a change
+# of unit is a factor of 1000 (m ⇄ mm); beyond that the geometry only overflows float32 (1e308
+# gives inf) or collapses onto the camera (1e-300).
+SCALE_RANGE = (1e-3, 1e3)
+# Distances along a ray, in metres: a macro subject is centimetres away, and nothing a camera on
+# the ground (or a plane at 10 km, whose horizon is ~360 km off) sees lies past 1000 km; beyond
+# these the scene is a point or float32 vertices lose their metres.
+DISTANCE_RANGE = (1e-4, 1e6)
+# Focal lengths and principal points of a known camera, in pixels: a 2000 mm lens on a sensor of
+# 2 µm pixels is 1e6 px; more only makes every ray the optical axis.
+MAX_CAMERA_PX = 1e6
+# Voxels of a fused shot, in metres: finer than a millimetre is below any prediction's accuracy
+# (and multiplies memory), coarser than 100 m merges whole buildings into one point.
+VOXEL_RANGE = (1e-3, 100.0)
+
 
 def make_options(cls: type, options: Any, fields: dict, what: str) -> Any:
     """`options` (an instance of the options dataclass `cls`) with `fields` replaced, or `cls`'s
@@ -121,6 +136,25 @@ def check_image_path(path: str | os.PathLike) -> str:
     return path
 
 
+# How a .blend starts: plain, gzip-compressed (before Blender 3.0) or zstd-compressed.
+BLEND_MAGIC = (b"BLENDER", b"\x1f\x8b", b"\x28\xb5\x2f\xfd")
+
+
+def check_blend_file(path: str | os.PathLike, what: str) -> str:
+    """An existing .blend's absolute path (by its first bytes, whatever its name says)."""
+    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    if not os.path.isfile(path):
+        raise AddonError(f"{what} {path}: .blend file not found")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError as exc:
+        raise AddonError(f"{what} {path}: cannot read ({exc.strerror})") from None
+    if not head.startswith(BLEND_MAGIC):
+        raise AddonError(f"{what} {path}: not a .blend file")
+    return path
+
+
 def check_weights(weights: str | os.PathLike | None) -> str | None:
     """Local paths must exist; hub ids ("owner/name" that is not a path) go to the worker."""
     if weights is None or weights == "":
@@ -155,6 +189,15 @@ def load_camera_json(camera: str | os.PathLike | dict) -> dict:
     if not isinstance(params, (list, tuple)) or not params or not all(
             isinstance(p, (int, float)) and not isinstance(p, bool) and np.isfinite(p) for p in params):
         raise AddonError(f"{source}: camera \"params\" must be a non-empty list of finite numbers")
+    # fx, fy, cx, cy first for every model but Spherical (its first four are unused); OPENCV and
+    # Fisheye624 may give one focal length for both (15 params).
+    name = camera["name"].lower()
+    if name != "spherical" and len(params) >= 4:
+        focal = 1 if name in ("opencv", "fisheye624") and len(params) == 15 else 2
+        if not all(0 < p <= MAX_CAMERA_PX for p in params[:focal]) or \
+                max(abs(p) for p in params[focal:focal + 2]) > MAX_CAMERA_PX:
+            raise AddonError(f"{source}: camera focal lengths must be in (0, {MAX_CAMERA_PX:g}] pixels and "
+                             f"the principal point within ±{MAX_CAMERA_PX:g}, got {params[:focal + 2]}")
     return {"name": camera["name"], "params": [float(p) for p in params]}
 
 
@@ -169,10 +212,53 @@ def check_stabilise(value: Any) -> str:
     return choices.check(value, choices.STABILISE, "stabilise")
 
 
-def check_scale(value: Any, what: str = "scale") -> float | None:
-    """None, or a positive finite number (a factor, or a distance in metres)."""
+def check_scale(value: Any, what: str = "scale", bounds: tuple[float, float] = SCALE_RANGE) -> float | None:
+    """None, or a finite number within `bounds` (a factor, or with other bounds a distance in
+    metres)."""
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
         raise AddonError(f"{what} must be a positive number, got {value!r}")
+    low, high = bounds
+    if not low <= value <= high:
+        raise AddonError(f"{what} must be between {low:g} and {high:g}, got {value:g}")
     return float(value)
+
+
+def check_voxel(value: Any, what: str = "voxel size") -> float | None:
+    """None, or a voxel edge in metres within VOXEL_RANGE."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+        raise AddonError(f"{what} {value!r} must be more than 0 m")
+    low, high = VOXEL_RANGE
+    if not low <= value <= high:
+        raise AddonError(f"{what} {value:g} m must be between {low:g} and {high:g} m")
+    return float(value)
+
+
+def check_step_fits(step: int | None, height: int, width: int, what: str) -> None:
+    """A user's density step against the image it samples: the grid always keeps the border
+    rows and columns, so a step past half the shorter side only adds corners (`--mesh-step
+    100000` gives 4 points); at most (short side − 1) // 2 keeps a row inside."""
+    if step is None or step == 1:
+        return
+    limit = max(1, (min(height, width) - 1) // 2)
+    if step > limit:
+        raise AddonError(f"{what} {step} is too large for a {width}×{height} image: at most {limit} "
+                         "(a row of samples inside the border)")
+
+
+def check_distances(distance: np.ndarray, source: str) -> None:
+    """Finite distances (NaN: no surface) within DISTANCE_RANGE, else one line saying how many
+    are out and their extremes."""
+    low, high = DISTANCE_RANGE
+    d = np.asarray(distance)
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(d)
+        out = finite & ((d < low) | (d > high))
+    count = int(out.sum())
+    if count:
+        lo, hi = float(np.min(d, where=finite, initial=np.inf)), float(np.max(d, where=finite, initial=0.0))
+        raise AddonError(f"{source}: {count} distances lie outside {low:g}–{high:g} m (from {lo:.3g} to "
+                         f"{hi:.3g} m); use NaN where there is no surface")

@@ -13,6 +13,24 @@ from . import rig
 from .rays import camera_rays
 
 
+# Panoramas no pinhole can show: what they see wraps round (or reflects) past 180°.
+NO_PINHOLE = ("EQUIRECTANGULAR", "CENTRAL_CYLINDRICAL", "MIRRORBALL")
+
+
+def check_prediction(pred, exact_rig: str = "AUTO") -> None:
+    """Before a build: refuse (one line) ST-maps for a prediction whose camera will be a
+    panorama no pinhole can show, decided as the build decides (the fitted kind, and whether the
+    exact rig takes over, whose ST-maps come from its rays)."""
+    from . import osl_rig
+    from .rays import fit_camera
+    fit = fit_camera(pred.rays)
+    kind = fit.params.get("panorama_type") if fit.is_panorama else None
+    exact = exact_rig == "ALWAYS" or (exact_rig == "AUTO" and osl_rig.recommend_exact(fit))
+    if kind in NO_PINHOLE and not exact:
+        raise AddonError(f"--stmap: the photo's camera is a panorama ({kind}): no pinhole can show it, "
+                         "no ST-maps written")
+
+
 def check_stmap_dir(folder: str | os.PathLike) -> str:
     """An existing, writable folder for the ST-maps."""
     folder = os.path.abspath(os.path.expanduser(os.fspath(folder)))
@@ -64,8 +82,7 @@ def write_stmaps(camera_obj, folder: str | os.PathLike, *, overscan: float = 0.0
     if rays is None:
         rays = camera_rays(camera_obj.data, w, h)
     kind = str(camera_obj.data.get("unik3d_fit_kind", camera_obj.data.type))
-    if camera_obj.data.type == "PANO" and getattr(camera_obj.data, "panorama_type", "") in (
-            "EQUIRECTANGULAR", "CENTRAL_CYLINDRICAL", "MIRRORBALL"):
+    if camera_obj.data.type == "PANO" and getattr(camera_obj.data, "panorama_type", "") in NO_PINHOLE:
         raise AddonError(f"camera {camera_obj.name!r} is a panorama ({kind}): no pinhole can show it, "
                          "no ST-maps written")
     target = target or target_pinhole(camera_obj.data, rays)

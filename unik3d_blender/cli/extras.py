@@ -11,6 +11,7 @@ they were.
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import shutil
 import tempfile
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 from ..errors import AddonError
+from . import exits
 
 # Writers: (what the run made, the temporary path to write) → a progress line or None.
 Writer = Callable[[Any, str], "str | None"]
@@ -54,31 +56,76 @@ def _needs_message(extra: Extra, group: tuple[str, ...]) -> str:
 
 
 def check_path(path: str, what: str, suffixes: Sequence[str] = ()) -> str:
-    """An output file's absolute path, refused in one line when it cannot be one: a wrong ending,
-    a folder, a folder that is missing or cannot be written."""
-    path = os.path.abspath(os.path.expanduser(path))
+    """An output file's absolute path (a link followed to the file it names, which is what gets
+    replaced), refused in one line when it cannot be one: a wrong ending, a folder, something
+    that is not a plain file (a device, a pipe: renaming over it would replace it), a folder
+    that is missing or cannot really be written (`probe_folder`)."""
+    path = os.path.realpath(os.path.abspath(os.path.expanduser(path)))
     if suffixes and not path.lower().endswith(tuple(suffixes)):
         raise AddonError(f"{path}: the {what} must end in {' or '.join(suffixes)}")
     if os.path.isdir(path):
         raise AddonError(f"{path}: the {what} is a directory")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise AddonError(f"{path}: the {what} exists and is not a plain file (a device, pipe or socket)")
     folder = os.path.dirname(path)
     if not os.path.isdir(folder):
         raise AddonError(f"{path}: folder {folder} for the {what} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise AddonError(f"{path}: folder {folder} for the {what} is not writable")
+    probe_folder(folder, f"{path}: the {what}")
     return path
 
 
 def check_folder(path: str, what: str) -> str:
-    """An existing, writable output folder's absolute path."""
-    folder = os.path.abspath(os.path.expanduser(path))
+    """An existing output folder that can really be written: its absolute path."""
+    folder = os.path.realpath(os.path.abspath(os.path.expanduser(path)))
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise AddonError(f"{folder}: the {what} folder is a file, not a folder")
     if not os.path.isdir(folder):
         raise AddonError(f"{folder}: the {what} folder does not exist")
-    if not os.access(folder, os.W_OK):
-        raise AddonError(f"{folder}: the {what} folder is not writable")
+    probe_folder(folder, f"{folder}: the {what} folder")
     return folder
+
+
+def probe_folder(folder: str, subject: str) -> None:
+    """Create and remove a file in `folder`, so that a folder nothing can be written to is
+    refused before any work: permissions say nothing for root, nor for read-only file systems,
+    `/proc` or `/sys`. `subject` opens the message ("<path>: the PLY")."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=folder)
+    except OSError as exc:
+        why = {errno.ENOENT: "it takes no new files", errno.EROFS: "read-only file system",
+               errno.EACCES: "permission denied", errno.EPERM: "not permitted",
+               errno.ENOSPC: "no space left"}.get(exc.errno, exc.strerror or str(exc))
+        raise AddonError(f"{subject} cannot be written in {folder} ({why})") from None
+    os.close(fd)
+    os.remove(probe)
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two paths name one file (through links, `..`, or hard links)."""
+    a, b = os.path.abspath(os.path.expanduser(os.fspath(a))), os.path.abspath(os.path.expanduser(os.fspath(b)))
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_not_inputs(targets: dict[str, str], names: dict[str, str], inputs: dict[str, Any]) -> None:
+    """Refuse, by name, an output that is also an input or another output's path.
+    `targets`: {key: path}; `names`: {key: its option, e.g. "-o"}; `inputs`: {option: path or
+    None} ("the image" for a positional one)."""
+    seen: dict[str, str] = {}
+    for key, path in targets.items():
+        for other, other_path in seen.items():
+            if same_file(path, other_path):
+                raise AddonError(f"{path}: {names.get(other, other)} and {names.get(key, key)} "
+                                 "name the same file")
+        seen[key] = path
+        for label, source in inputs.items():
+            if source and os.path.exists(os.fspath(source)) and same_file(path, source):
+                raise AddonError(f"{path}: {names.get(key, key)} would overwrite the input "
+                                 f"({label}); choose another path")
 
 
 def requested(args: argparse.Namespace, extras: Sequence[Extra]) -> list[Extra]:
@@ -86,26 +133,26 @@ def requested(args: argparse.Namespace, extras: Sequence[Extra]) -> list[Extra]:
 
 
 def check_targets(args: argparse.Namespace, extras: Sequence[Extra], outputs: Iterable[str],
-                  inputs: Iterable[str], main: dict[str, str]) -> dict[str, str]:
+                  inputs: dict[str, Any], main: dict[str, str],
+                  main_names: dict[str, str] | None = None) -> dict[str, str]:
     """{dest: absolute target} for every extra asked for, after every rule: endings, folders, the
     outputs it needs, no output on an input, no two outputs on one path. `main` holds the
-    command's own targets already checked ({"output": OUT.blend})."""
+    command's own targets already checked ({"output": OUT.blend}), `main_names` their options
+    (default "-o" for "output"); `inputs` {option: path or None} the files it reads."""
     outputs = set(outputs)
     targets = dict(main)
+    names = {"output": "-o", **(main_names or {})}
     for extra in requested(args, extras):
         for group in extra.needs:
             if not outputs & set(group):
                 raise AddonError(_needs_message(extra, group))
         value = getattr(args, extra.dest)
+        names[extra.dest] = extra.option
         if extra.kind == "file":
             targets[extra.dest] = check_path(value, extra.what, extra.suffixes)
         elif extra.kind == "folder":
             targets[extra.dest] = check_folder(value, extra.what)
-    if len(set(targets.values())) != len(targets):
-        raise AddonError("two outputs have the same path")
-    for path in inputs:
-        if path and os.path.abspath(path) in targets.values():
-            raise AddonError(f"{os.path.abspath(path)}: an output would overwrite the input")
+    check_not_inputs(targets, names, inputs)
     return targets
 
 
@@ -125,15 +172,19 @@ class Staging:
                 self.tmp[key] = f"{path}.part{os.getpid()}{ext}"
 
     def commit(self) -> None:
-        for key, tmp in self.tmp.items():
-            target = self.targets[key]
-            if key in self.folders:
-                for name in sorted(os.listdir(tmp)):
-                    os.replace(os.path.join(tmp, name), os.path.join(target, name))
-                os.rmdir(tmp)
-            else:
-                os.replace(tmp, target)
-        self.tmp = {}
+        """Every output into place, Ctrl-C held meanwhile (all of them or, before, none)."""
+        with exits.shielded():
+            for key, tmp in self.tmp.items():
+                target = self.targets[key]
+                if key in self.folders:
+                    for name in sorted(os.listdir(tmp)):
+                        os.replace(os.path.join(tmp, name), os.path.join(target, name))
+                    os.rmdir(tmp)
+                else:
+                    _remove(tmp + "1")   # a second save's backup of the temporary .blend
+                    os.replace(tmp, target)
+            self.tmp = {}
+            exits.mark_written()
 
     def discard(self) -> None:
         for key, tmp in self.tmp.items():
@@ -141,12 +192,15 @@ class Staging:
                 shutil.rmtree(tmp, ignore_errors=True)
                 continue
             for leftover in (tmp, tmp + "1"):
-                if os.path.exists(leftover):
-                    try:
-                        os.remove(leftover)
-                    except OSError:
-                        pass
+                _remove(leftover)
         self.tmp = {}
+
+
+def _remove(path: str) -> None:
+    try:
+        os.remove(path)
+    except OSError:
+        pass
 
 
 def write_all(run: Any, extras: Sequence[Extra], args: argparse.Namespace, staging: Staging,

@@ -23,7 +23,7 @@ from .. import choices
 from ..camera.export import FORMATS
 from ..errors import AddonError
 from . import exits
-from .common import Parser, Progress, number
+from .common import Parser, Progress, number, save_blend, start_blender
 from .extras import Extra, Staging, add_options, check_path, check_targets, write_all
 
 
@@ -163,6 +163,25 @@ def _summary(made) -> str:
     return "built " + ", ".join(parts)
 
 
+def _inputs(args: argparse.Namespace, image: str, options) -> dict[str, str | None]:
+    """Every file this run reads, by the option that names it (no output may be one of them)."""
+    weights = options.weights if options.weights and os.path.isfile(options.weights) else None
+    return {"the image": image, "--from-prediction": args.from_prediction, "--camera": args.camera,
+            "--weights": weights, "--python": args.python}
+
+
+def _prediction_checks(args: argparse.Namespace, options) -> Callable[[Any], None]:
+    """The refusals that need the prediction (its size, its lens), run on it before the build:
+    at once for --from-prediction, else when the network is done."""
+    def check(pred) -> None:
+        options.check_image_size(pred.height, pred.width)
+        if args.stmap:
+            from ..camera.stmap_files import check_prediction
+            check_prediction(pred, options.exact_rig)
+
+    return check
+
+
 def run(args: argparse.Namespace) -> dict[str, str]:
     from .. import validate
     from ..pipeline.options import ReconstructOptions
@@ -175,21 +194,20 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         allow_network=args.allow_network, mesh_step=args.mesh_step, points_step=args.points_step,
         max_stretch=args.max_stretch, exact_rig=args.exact_rig, runtime_dir=args.runtime_dir,
         align=args.align, scale=args.scale)
-    targets = check_targets(args, EXTRAS, options.outputs, [image, args.from_prediction, args.camera],
+    targets = check_targets(args, EXTRAS, options.outputs, _inputs(args, image, options),
                             {"output": check_path(args.output, "output", (".blend",))})
     from_prediction = None
     if args.from_prediction:
         from ..pipeline.prediction_file import load_prediction_file
         from_prediction = load_prediction_file(args.from_prediction)
+        options.check_image_size(from_prediction.height, from_prediction.width)
     progress = Progress(args.quiet)
 
-    import bpy
-
+    bpy = start_blender()
     from ..pipeline import reconstruct
     from ..worker import client
     if "turntable" in targets and not bpy.app.build_options.codec_ffmpeg:
         raise AddonError("--turntable: this Blender was built without FFmpeg, so it cannot write movies")
-    bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     python = options.python or (None if from_prediction is not None else client.default_python(options.runtime_dir))
     staging = Staging(targets, folders={e.dest for e in EXTRAS if e.kind == "folder"})
@@ -205,26 +223,27 @@ def run(args: argparse.Namespace) -> dict[str, str]:
                 from_prediction.save(staging.tmp["prediction"])
         made = reconstruct.reconstruct_image(
             image, camera=camera, scene=scene, progress=progress, prediction=from_prediction,
+            check=_prediction_checks(args, options),
             options=ReconstructOptions.make(options, python=python, ray_map_dir=ray_map_dir,
                                             keep_prediction=staging.tmp.get("prediction")
                                             if from_prediction is None else None))
         progress.release()
         progress.say(f"align: {made.align_note or 'level rig'}")
-        note = reconstruct.demo_note(made)
-        if note:  # shown even with --quiet: the result is not what a real checkpoint gives
-            sys.stderr.write(f"unik3d: NOTE: {note}\n")
-        if made.precision_note:
-            sys.stderr.write(f"unik3d: NOTE: {made.precision_note}\n")
         progress.say(_summary(made))
         write_all(_Run(made, scene, image, progress.say), EXTRAS, args, staging, progress.say)
         progress.say("saving")
-        bpy.ops.wm.save_as_mainfile(filepath=staging.tmp["output"], check_existing=False)
+        save_blend(staging.tmp["output"], targets["output"])
         staging.commit()
     finally:
         shutil.rmtree(ray_map_dir, ignore_errors=True)
         staging.discard()
     for path in targets.values():
         progress.say(f"wrote {path}")
+    # Notes after success only, so that a refusal stays one line; shown even with --quiet: the
+    # result is not what a real checkpoint (or the precision asked for) gives.
+    for note in (reconstruct.demo_note(made), made.precision_note):
+        if note:
+            sys.stderr.write(f"unik3d: NOTE: {note}\n")
     return targets
 
 
@@ -240,4 +259,4 @@ def _stop_workers() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exits.exit_quietly(main())

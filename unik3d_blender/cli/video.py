@@ -16,7 +16,8 @@ the same folder (e.g. `--frames 1-50 -o a.blend`, `--frames 51-100 -o b.blend`) 
 `--combine` joins them into one shot. Each chunk's .blend also plays on its own. With
 `--lock-lens`, give every chunk the whole shot as `--lens-frames` so they lock the same lens.
 Running the same command again resumes from the first missing frame.
-Bad input: one line on stderr, exit status 2, no output file. Ctrl-C keeps the frames done.
+Bad input: one line on stderr, exit status 2, no output file. Ctrl-C (exit 130) writes no .blend
+and keeps the frames done in the cache: the same command resumes from them.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from .. import choices
 from ..errors import AddonError
 from ..video.options import SHOT_OUTPUTS, ShotOptions
 from . import exits
-from .common import Parser, number
+from .common import Parser, number, save_blend, start_blender
 from .extras import Staging, check_path, check_targets
 
 MOVIE_EXTENSIONS = {".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".mxf", ".mpg", ".mpeg",
@@ -182,17 +183,6 @@ def _setup_scene(scene, objects: dict, first: int, last: int, width: int, height
         strip.mute = False
 
 
-def _save(staging: Staging) -> None:
-    """Save under the temporary name beside the output, then store every path (footage, caches)
-    relative to it, so the shot folder can move as a whole (paths stay absolute until the file
-    has a location to be relative to); `commit` renames it into place."""
-    import bpy
-    path = staging.tmp["output"]
-    bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False, compress=False)
-    bpy.ops.file.make_paths_relative()
-    bpy.ops.wm.save_mainfile(filepath=path, check_existing=False, compress=False)
-
-
 def _options(args) -> ShotOptions:
     options = ShotOptions(
         weights=args.weights, resolution_level=args.resolution_level, outputs=args.outputs,
@@ -217,28 +207,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args) -> int:
+    from .. import validate
     out = check_path(args.output, "output", (".blend",))
     options = _options(args)
     _check_fuse(args)
-    inputs = [args.video, args.open]
-    targets = {"output": out}
+    weights = options.weights if options.weights and os.path.isfile(options.weights) else None
+    inputs = {"the video": args.video, "--open": args.open, "--weights": weights, "--python": args.python}
+    main, names = {"output": out}, {}
     if args.fuse_ply:
-        targets = check_targets(args, (), (), inputs, {"output": out, "fuse_ply": check_path(
-            args.fuse_ply, "fused cloud PLY", (".ply",))})
-    else:
-        check_targets(args, (), (), inputs, targets)
+        main["fuse_ply"] = check_path(args.fuse_ply, "fused cloud PLY", (".ply",))
+        names["fuse_ply"] = "--fuse-ply"
+    targets = check_targets(args, (), (), inputs, main, names)
     if not args.combine and not args.video:
         raise AddonError("give a video file (or --combine CACHE_DIR)")
-    try:
-        import bpy
-    except ImportError:
-        raise AddonError("bpy is not available: run with Blender's Python or install the bpy module") from None
-    if args.open:
-        if not os.path.isfile(args.open):
-            raise AddonError(f"--open {args.open}: .blend file not found")
-        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.open))
-    else:
-        bpy.ops.wm.read_homefile(use_empty=True)
+    if args.combine and not Path(args.combine).is_dir():
+        raise AddonError(f"{args.combine}: cache folder not found")
+    opened = validate.check_blend_file(args.open, "--open") if args.open else None
+    start_blender(opened)
     staging = Staging(targets)
     try:
         code = _combine(args, options, staging) if args.combine else _run(args, options, staging)
@@ -265,6 +250,8 @@ def _run(args, options: ShotOptions, staging: Staging) -> int:
     out = Path(staging.targets["output"])
     if options.cache_dir is None:
         options = ShotOptions.make(options, cache_dir=str(out.parent / f"{video.stem}_unik3d"))
+    cache_dir = Path(options.cache_dir)
+    tidy = _CacheTidy(cache_dir)
     scene = bpy.context.scene
     clip = None
     if args.scale_solve:
@@ -272,31 +259,36 @@ def _run(args, options: ShotOptions, staging: Staging) -> int:
         if clip is None:
             raise AddonError(f"--scale-solve {args.scale_solve!r}: no movie clip of that name")
     start = time.perf_counter()
-    interrupted = False
     holder: dict = {}
     try:
         summary = reconstruct_video(str(video), frames, scene=scene, blend_dir=None,
                                     on_progress=_progress(start), job_out=holder, options=options)
     except (KeyboardInterrupt, Cancelled):
-        interrupted = True
-        summary = holder["job"].summary() if holder.get("job") else None
-        if not summary or not summary["done"]:
-            raise AddonError("interrupted before the first frame; nothing written") from None
+        job = holder.get("job")
+        done = job.done if job is not None else 0
+        tidy.after_failure(done)
+        total = f" of {job.total}" if job is not None else ""
+        kept = (f"; the {done} frames done are kept in {cache_dir}: run the same command again to resume"
+                if done else "")
+        raise exits.Interrupted(f"interrupted after {done}{total} frames; nothing written{kept}") from None
+    except BaseException:
+        job = holder.get("job")
+        tidy.after_failure(job.done if job is not None else 0)
+        raise
+    tidy.after_failure(summary["done"])   # the worker's emptied work folder
     job = holder["job"]
     objects = summary["objects"]
     if not objects:
         raise AddonError("no frames were reconstructed")
-    if clip is not None and not interrupted:
+    if clip is not None:
         from ..video.clip_scale import scale_solve
         say(scale_solve(clip, scene, summary["meta"])["message"])
-    if args.fuse and not interrupted:
+    if args.fuse:
         _fuse(args, summary["meta"], scene, staging.tmp.get("fuse_ply"))
     fps = (job.last_reply or {}).get("video", {}).get("fps") or job.source.fps
     _setup_scene(scene, objects, job.timeline[0], job.timeline[-1], job.grid.width, job.grid.height,
                  fps, str(video))
-    _save(staging)
-    if interrupted:
-        staging.tmp.pop("fuse_ply", None)
+    save_blend(staging.tmp["output"], staging.targets["output"], relative=True, compress=False)
     staging.commit()
     say(f"{summary['done']}/{summary['total']} frames → {out} (cache {summary['cache']}){lens_note(summary)}")
     if (job.last_reply or {}).get("demo"):
@@ -304,9 +296,30 @@ def _run(args, options: ShotOptions, staging: Staging) -> int:
         say(f"NOTE: {DEMO_NOTE}")
     if (job.last_reply or {}).get("precision_note"):
         say(f"NOTE: {job.last_reply['precision_note']}")
-    if interrupted:
-        raise exits.Interrupted("interrupted; run the same command again to resume")
     return exits.OK
+
+
+class _CacheTidy:
+    """What a run leaves in the frame cache: the frames done stay (a run resumes from them),
+    but folders this run made and left empty go (the worker's `work_*` folder for the per-frame
+    files; after a failure before any frame, the cache folder itself when it is new)."""
+
+    def __init__(self, cache_dir: Path) -> None:
+        self.cache_dir = cache_dir
+        self.existed = cache_dir.exists()
+        self.work_before = set(cache_dir.glob("work_*")) if self.existed else set()
+
+    def after_failure(self, done: int) -> None:
+        if not self.cache_dir.is_dir():
+            return
+        try:
+            for work in self.cache_dir.glob("work_*"):
+                if work not in self.work_before and work.is_dir() and not any(work.iterdir()):
+                    work.rmdir()
+            if not done and not self.existed and not any(self.cache_dir.iterdir()):
+                self.cache_dir.rmdir()
+        except OSError:   # another chunk writing into the same folder: its files stay
+            pass
 
 
 def _combine(args, options: ShotOptions, staging: Staging) -> int:
@@ -318,19 +331,27 @@ def _combine(args, options: ShotOptions, staging: Staging) -> int:
     if not cache.is_dir():
         raise AddonError(f"{args.combine}: cache folder not found")
     check_camera(bpy.context.scene, options.along_camera)  # before anything is written
-    meta_path = combine(cache)
-    meta = load_meta(meta_path)
-    scene = bpy.context.scene
-    objects = build_from_cache(meta_path, scene, blend_dir=None, outputs=options.outputs,
-                               along_camera=options.along_camera)
-    s = meta["settings"]
-    w, h, _ = meta["grid"]
-    video = s["video"] if isinstance(s["video"], str) else None
-    if args.fuse:
-        _fuse(args, meta_path, scene, staging.tmp.get("fuse_ply"))
-    _setup_scene(scene, objects, s["timeline"][0], s["timeline"][-1], w, h, meta.get("fps") or 0.0,
-                 video)
-    _save(staging)
+    made_before = {p: p.stat().st_mtime_ns for p in cache.glob("shot.*")}
+    try:
+        meta_path = combine(cache)
+        meta = load_meta(meta_path)
+        scene = bpy.context.scene
+        objects = build_from_cache(meta_path, scene, blend_dir=None, outputs=options.outputs,
+                                   along_camera=options.along_camera)
+        s = meta["settings"]
+        w, h, _ = meta["grid"]
+        video = s["video"] if isinstance(s["video"], str) else None
+        if args.fuse:
+            _fuse(args, meta_path, scene, staging.tmp.get("fuse_ply"))
+        _setup_scene(scene, objects, s["timeline"][0], s["timeline"][-1], w, h, meta.get("fps") or 0.0,
+                     video)
+        save_blend(staging.tmp["output"], staging.targets["output"], relative=True, compress=False)
+    except BaseException:
+        # The combined files this run made for a shot it could not write go again.
+        for path in cache.glob("shot.*"):
+            if path not in made_before:
+                path.unlink(missing_ok=True)
+        raise
     staging.commit()
     say(f"combined {len(meta.get('chunks', []))} chunks, {len(meta['records'])} frames → "
         f"{staging.targets['output']}")
@@ -338,4 +359,4 @@ def _combine(args, options: ShotOptions, staging: Staging) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    exits.exit_quietly(main())

@@ -185,7 +185,8 @@ def scale_rig(rig_obj: bpy.types.Object, factor: float) -> None:
 def set_scale_from_two_points(obj: Any, distance: float) -> float:
     """Rescale the rig of mesh `obj` so that its two selected vertices are `distance` metres
     apart; returns the factor applied. Bad input changes nothing."""
-    distance = validate.check_scale(distance, "the real distance between the two points")
+    distance = validate.check_scale(distance, "the real distance between the two points",
+                                    validate.DISTANCE_RANGE)
     rig_obj = rig_of(obj)
     verts = selected_vertices(obj)
     if len(verts) != 2:

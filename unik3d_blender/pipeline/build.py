@@ -83,6 +83,7 @@ def build_from_prediction(pred: Prediction, name: str, outputs: Iterable[str] | 
     if not isinstance(name, str) or not name.strip():
         raise AddonError("the reconstruction needs a non-empty name")
     rig.check_supported(opts.exact_rig)
+    opts.check_image_size(pred.height, pred.width)
     mesh_step = opts.mesh_step or mesh.auto_step(pred.height, pred.width)
     points_step = opts.points_step or points.auto_step(pred.height, pred.width)
     max_stretch = opts.max_stretch or mesh.DEFAULT_MAX_STRETCH

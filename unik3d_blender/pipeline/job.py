@@ -68,8 +68,10 @@ class ReconstructJob:
     def __init__(self, image: str | os.PathLike | bpy.types.Image, *, camera: Any = None,
                  scene: bpy.types.Scene | None = None, progress: Progress | None = None,
                  prediction: Prediction | str | os.PathLike | None = None,
-                 options: ReconstructOptions | None = None, **option_fields: Any) -> None:
+                 options: ReconstructOptions | None = None,
+                 check: Callable[[Prediction], None] | None = None, **option_fields: Any) -> None:
         self.options = opts = ReconstructOptions.make(options, **option_fields)
+        self.check = check          # the caller's own refusals, on the prediction, before the build
         rig.check_supported(opts.exact_rig)
         self.progress = progress or (lambda stage, fraction: None)
         self.scene = scene
@@ -307,6 +309,8 @@ class ReconstructJob:
         if self.state != "ready" or self.prediction is None:
             raise AddonError(f"reconstruction is not ready ({self.error or self.state})")
         try:
+            if self.check is not None:
+                self.check(self.prediction)
             t = time.perf_counter()
             meta = {
                 "source": self.image_path or (self.datablock.name if self.datablock else None),

@@ -54,6 +54,13 @@ class ReconstructOptions:
         for key, value in checked.items():
             object.__setattr__(self, key, value)
 
+    def check_image_size(self, height: int, width: int) -> None:
+        """The density steps asked for, against the size of the image they sample."""
+        if "mesh" in self.outputs:
+            validate.check_step_fits(self.mesh_step, height, width, "mesh step")
+        if "points" in self.outputs:
+            validate.check_step_fits(self.points_step, height, width, "point step")
+
     @property
     def load_settings(self) -> LoadSettings:
         """What the worker must have loaded for this run."""

@@ -15,6 +15,7 @@ import zipfile
 
 import numpy as np
 
+from .. import validate
 from ..errors import AddonError
 from ..prediction import Prediction
 
@@ -31,13 +32,41 @@ def _array(arrays: dict, key: str, path: str, shape: tuple, what: str) -> np.nda
     return value
 
 
+# The largest prediction taken, in pixels: the largest single photos are 150 MP; a file that
+# declares more (a 600-byte .npz can claim 100000×100000) is refused before it is read.
+MAX_PIXELS = 200_000_000
+
+
+def _declared_shapes(path: str) -> dict[str, tuple[int, ...]]:
+    """The shape each array of an .npz says it has, read from the headers alone."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with archive.open(info) as member:
+                major, _ = np.lib.format.read_magic(member)
+                read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                shapes[info.filename[:-4]] = tuple(int(n) for n in read(member)[0])
+    return shapes
+
+
 def load_prediction_file(path: str | os.PathLike) -> Prediction:
     """The `Prediction` in an .npz with at least `rays` and `distance`; AddonError (one line
     naming the key) for a missing file, a missing key, a wrong shape or non-unit rays."""
     path = os.path.abspath(os.path.expanduser(os.fspath(path)))
     if not os.path.isfile(path):
         raise AddonError(f"{path}: prediction file not found")
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            npy = f.read(6) == b"\x93NUMPY"
+        raise AddonError(f"{path}: " + ("a .npy file (one array), not" if npy else "not")
+                         + " a prediction .npz (a zip of arrays with the keys 'rays' and 'distance')")
     try:
+        for key, shape in _declared_shapes(path).items():
+            if int(np.prod(shape, dtype=np.float64)) > 3 * MAX_PIXELS:
+                raise AddonError(f"{path}: key {key!r} declares shape {'×'.join(map(str, shape))}, more than "
+                                 f"a {MAX_PIXELS // 1_000_000}-megapixel prediction holds")
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -63,6 +92,7 @@ def load_prediction_file(path: str | os.PathLike) -> Prediction:
         bad = np.isfinite(distance) & (distance <= 0)
     if bad.any():
         raise AddonError(f"{path}: key 'distance' has {int(bad.sum())} values ≤ 0 (use NaN for no surface)")
+    validate.check_distances(distance, f"{path}: key 'distance'")
     # A surface needs a ray: distances where the lens maps none are dropped.
     distance = np.where(finite, distance, np.nan).astype(np.float32)
     confidence = None

@@ -12,7 +12,7 @@ leaves it exactly as it was; if building fails halfway, whatever was created is 
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, Callable
 
 import bpy
 
@@ -39,6 +39,7 @@ def reconstruct_image(image: str | os.PathLike | bpy.types.Image, *, camera: Any
                       scene: bpy.types.Scene | None = None, progress: Progress | None = None,
                       prediction: Prediction | str | os.PathLike | None = None,
                       options: ReconstructOptions | None = None,
+                      check: Callable[[Prediction], None] | None = None,
                       **option_fields: Any) -> Reconstruction:
     """Reconstruct one image into a new collection; returns the created datablocks by role.
 
@@ -50,9 +51,10 @@ def reconstruct_image(image: str | os.PathLike | bpy.types.Image, *, camera: Any
     `points_step`, `max_stretch`, `exact_rig` ("auto", "always" or "never"), `ray_map_dir`,
     `keep_prediction`, `runtime_dir`, `align` ("auto", "floor" or "level": stand the rig on the
     floor found in the prediction), `scale` (a factor about the camera) — are given as keywords
-    or as a `ReconstructOptions`. Without `python`, the worker runs in the managed runtime in
+    or as a `ReconstructOptions`. `check(prediction)`: the caller's own refusals (AddonError),
+    run on the prediction before anything is built. Without `python`, the worker runs in the managed runtime in
     `runtime_dir` (default: the add-on's user folder). Raises AddonError (one line) for any bad
     input."""
     job = ReconstructJob(image, camera=camera, scene=scene, progress=progress, prediction=prediction,
-                         options=options, **option_fields)
+                         options=options, check=check, **option_fields)
     return job.run()

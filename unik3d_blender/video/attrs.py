@@ -79,12 +79,15 @@ def concatenate(parts: list[str | os.PathLike], out: str | os.PathLike, n_vertic
     blank["rgb"] = 128
     blank["confidence"] = np.nan
     tmp = target.with_name(target.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        for records, count in zip(found, samples):
-            have = 0 if records is None else min(len(records), count)
-            if have:
-                fh.write(np.ascontiguousarray(records[:have]).tobytes())
-            for _ in range(count - have):
-                fh.write(blank.tobytes())
-    os.replace(tmp, target)
+    try:
+        with open(tmp, "wb") as fh:
+            for records, count in zip(found, samples):
+                have = 0 if records is None else min(len(records), count)
+                if have:
+                    fh.write(np.ascontiguousarray(records[:have]).tobytes())
+                for _ in range(count - have):
+                    fh.write(blank.tobytes())
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
     return True

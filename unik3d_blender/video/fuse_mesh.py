@@ -104,7 +104,7 @@ class SurfaceFusion:
         self.frames += 1
         if len(self.keys) > MAX_VOXELS:
             raise AddonError(f"fuse mesh: the set needs more than {MAX_VOXELS:,} voxels of "
-                             f"{self.voxel:.3f} m after {self.frames} frames; use a larger mesh voxel "
+                             f"{self.voxel:.3g} m after {self.frames} frames; use a larger mesh voxel "
                              "or fuse fewer frames")
 
     def _merge(self, keys, w, wd, cw, wc) -> None:

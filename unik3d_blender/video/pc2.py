@@ -48,6 +48,9 @@ def read(path: str | os.PathLike, mmap: bool = True) -> tuple[dict, np.ndarray]:
     shape = (head["samples"], head["points"], 3)
     if head["samples"] == 0:
         return head, np.zeros(shape, np.float32)
+    need = HEADER_SIZE + 12 * head["samples"] * head["points"]
+    if os.path.getsize(path) < need:
+        raise AddonError(f"{path}: point cache is shorter than its header says")
     if mmap:
         data = np.memmap(path, dtype="<f4", mode="r", offset=HEADER_SIZE, shape=shape)
     else:
@@ -129,6 +132,15 @@ def concatenate(parts: list[str | os.PathLike], out: str | os.PathLike, start: f
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
     total = sum(h["samples"] for h in heads)
+    try:
+        _copy_samples(parts, heads, tmp, points, start, rate, total)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)   # a part cut short, a full disk: no half-written .tmp left
+    return total
+
+
+def _copy_samples(parts, heads, tmp: Path, points: int, start: float, rate: float, total: int) -> None:
     with open(tmp, "wb") as dst:
         dst.write(_HEADER.pack(MAGIC, 1, points, float(start), float(rate), total))
         for p, h in zip(parts, heads):
@@ -141,8 +153,6 @@ def concatenate(parts: list[str | os.PathLike], out: str | os.PathLike, start: f
                         raise AddonError(f"{p}: point cache is shorter than its header says")
                     dst.write(chunk)
                     remaining -= len(chunk)
-    os.replace(tmp, out)
-    return total
 
 
 def modifier_timing(first_frame: float, step: int) -> tuple[float, float]:

@@ -110,7 +110,8 @@ def reconstruct_video(path: str | os.PathLike, frames: list[int] | None = None, 
     source = _strip.from_video_file(path, n_frames or 10**9)
     if frames is None:
         if not n_frames:
-            raise AddonError(f"{path}: cannot tell the clip's length; give the frames (--frames A-B)")
+            raise AddonError(f"{path}: Blender cannot read this movie's length (is it a movie it can "
+                             "decode?); give the frames (--frames A-B) to let the worker read it")
         frames = list(range(1, n_frames + 1, opts.step))
     frames = sorted(set(int(f) for f in frames))
     if n_frames and frames[-1] > n_frames:
@@ -130,7 +131,11 @@ def _movie_frames(path: str) -> int:
     image = None
     try:
         image = bpy.data.images.load(path, check_existing=False)
-        return int(image.frame_duration) if image.source == "MOVIE" else 0
+        # A file Blender cannot decode still loads, as one frame of no pixels: unknown length
+        # then (the worker reads the file itself and says what is wrong with it).
+        if image.source != "MOVIE" or not image.size[0]:
+            return 0
+        return int(image.frame_duration)
     except RuntimeError:
         return 0
     finally:

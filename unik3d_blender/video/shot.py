@@ -32,7 +32,7 @@ from ..errors import AddonError
 from ..geometry.sampling import CV_TO_LOCAL
 from ..lens.camera_fit import fit_pinhole
 from ..worker.protocol import LoadSettings
-from . import along, attrs, build, pc2
+from . import along, attrs, build, cache_check, pc2
 from .grid import DEFAULT_MAX_VERTICES, Grid, auto_stride
 from .strip import Source
 
@@ -90,7 +90,7 @@ def load_meta(meta_path: str | os.PathLike) -> dict | None:
     """A cache's JSON with its per-frame records, or None."""
     meta_path = Path(meta_path)
     meta = _read_json(meta_path)
-    if meta is not None:
+    if isinstance(meta, dict):
         meta["records"] = _read_records(records_path(meta_path))
     return meta
 
@@ -478,7 +478,7 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
         meta = load_meta(path)
         if not meta or meta.get("version") != META_VERSION:
             continue
-        metas.append((path, meta))
+        metas.append((path, cache_check.check_meta(meta, path)))
     if not metas:
         raise AddonError(f"{cache_dir}: no finished chunks to combine")
     metas.sort(key=lambda pm: pm[1]["settings"]["video_frames"][0])
@@ -498,6 +498,7 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
         if frames and s["video_frames"][0] != frames[-1] + s["step"]:
             raise AddonError(f"{path.name}: chunk starts at frame {s['video_frames'][0]}, "
                              f"expected {frames[-1] + s['step']} (gap or overlap)")
+        cache_check.check_pc2(path.with_suffix(".pc2"), Grid(*meta["grid"]).n_vertices, len(meta["records"]))
         frames += s["video_frames"]
         timeline += s["timeline"]
         records += meta["records"]
@@ -530,9 +531,11 @@ def build_from_cache(meta_path: str | os.PathLike, scene=None, blend_dir: str | 
     meta = load_meta(meta_path)
     if not meta or not meta.get("grid") or not meta.get("records"):
         raise AddonError(f"{meta_path}: not a UniK3D shot cache (or it has no frames yet)")
+    cache_check.check_meta(meta, meta_path)
     s = meta["settings"]
     grid = Grid(*meta["grid"])
     pc2_path = meta_path.with_suffix(".pc2")
+    cache_check.check_pc2(pc2_path, grid.n_vertices, min(len(meta["records"]), pc2.read_header(pc2_path)["samples"]))
     head, data = pc2.read(pc2_path)
     if head["points"] != grid.n_vertices:
         raise AddonError(f"{pc2_path}: point count {head['points']} does not match the grid")

@@ -15,6 +15,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from .. import validate
 from ..errors import AddonError
 from ..geometry import points as cloud
 from ..geometry.export import write_ply
@@ -40,10 +41,8 @@ def check_options(every: int, voxel: float, mesh_voxel: float | None = None,
     """One line (AddonError) for a fuse setting that cannot work; the CLI asks before its run."""
     if int(every) < 1:
         raise AddonError(f"fuse: every {every}: must be 1 or more")
-    if not voxel > 0:
-        raise AddonError(f"fuse: voxel size {voxel} must be more than 0 m")
-    if mesh_voxel is not None and not mesh_voxel > 0:
-        raise AddonError(f"fuse: mesh voxel size {mesh_voxel} must be more than 0 m")
+    validate.check_voxel(voxel, "fuse: voxel size")
+    validate.check_voxel(mesh_voxel, "fuse: mesh voxel size")
     if ply_path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(ply_path))):
         raise AddonError(f"{ply_path}: folder {os.path.dirname(os.path.abspath(ply_path))} does "
                          "not exist")
@@ -136,7 +135,7 @@ def fuse_shot(meta_path: str | os.PathLike, scene=None, *, every: int = DEFAULT_
         surface_mesh = surface.mesh()
         if not len(surface_mesh[1]):
             raise AddonError(f"{meta_path.name}: the frames agree on no closed surface at "
-                             f"{surface.voxel:.3f} m voxels; try a larger mesh voxel or more frames")
+                             f"{surface.voxel:.3g} m voxels; try a larger mesh voxel or more frames")
     created: list = []
     try:
         mat = attribute_material(f"{name} Colour", cloud.COLOR_ATTRIBUTE,
