@@ -32,8 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='a camera JSON file {"name": ..., "params": [...]} (Pinhole, OPENCV, '
                         "Fisheye624, MEI, EUCM, Spherical) in input-image pixels")
     p.add_argument("--rays", default=None, help="a .npy (H, W, 3) ray map at the input size")
-    p.add_argument("--resolution-level", type=int, default=9,
-                   help="0..9 picks the network resolution band (official scripts: 9); -1 = the whole band")
+    p.add_argument("--resolution-level", default="9",
+                   help="0..9 picks the network resolution band (official scripts: 9)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps (default cpu)")
     p.add_argument("--precision", default="exact", choices=("exact", "fast"),
                    help="exact (fp32, default) or fast: bf16 on CPUs with AMX / AVX-512-BF16, fp16 "
@@ -48,8 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> None:
     from . import runner
     # Cheap checks first, so a typo is reported before the weights are read.
-    runner.check_outputs(args.out, args.ply, args.image)
-    runner.check_level(args.resolution_level)
+    weights = args.weights if args.weights and os.path.isfile(args.weights) else None
+    runner.check_outputs(args.out, args.ply, args.image,
+                         {"--camera": args.camera, "--rays": args.rays, "--weights": weights})
+    level = runner.check_level(args.resolution_level, whole_band=False)
     from .images import load_image
     image = load_image(args.image)
     camera = runner.load_camera(args.camera)
@@ -62,31 +64,71 @@ def run(args: argparse.Namespace) -> None:
                           precision=args.precision)
     rays = runner.load_rays(args.rays, image.shape[:2])
     runner.predict_to_files(pred, image, args.out, camera=camera, rays=rays,
-                            resolution_level=args.resolution_level, ply=args.ply)
+                            resolution_level=level, ply=args.ply)
     if pred.demo:  # after success, so that a failure stays one line
         sys.stderr.write("note: used the bundled DEMO model (small, trained on synthetic scenes "
                          "only; its camera estimate is not reliable); for real photos pass "
                          "--weights with an official UniK3D checkpoint (non-commercial licence)\n")
 
 
+class _Sigint:
+    """Ctrl-C as KeyboardInterrupt, remembered: whatever the interrupt turns into on its way out
+    (torch's import can make an ImportError of it), the run ends as interrupted."""
+    received = False
+
+    @classmethod
+    def handler(cls, signum, frame) -> None:
+        cls.received = True
+        raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    import signal
     from .threads import passive_openmp_waits
     passive_openmp_waits()   # before torch loads
     args = build_parser().parse_args(argv)
+    previous = signal.signal(signal.SIGINT, _Sigint.handler)
+    try:
+        return _ended(args)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _stamp(path: str) -> int | None:
+    try:
+        return os.stat(path).st_mtime_ns
+    except (OSError, ValueError, TypeError):
+        return None
+
+
+def _ended(args: argparse.Namespace) -> int:
+    before = _stamp(args.out)
+
+    def interrupted() -> int:
+        # The outputs are renamed into place all together (runner.write_outputs), so a new
+        # --out means every output was written in full.
+        after = _stamp(args.out)
+        written = after is not None and after != before
+        sys.stderr.write("error: interrupted after every output had been written (they are complete)\n"
+                         if written else "error: interrupted; nothing written\n")
+        return 130
+
     try:
         run(args)
-    except UniK3DError as exc:
-        sys.stderr.write(f"error: {_one_line(exc)}\n")
-        return 2
     except KeyboardInterrupt:
-        sys.stderr.write("error: interrupted\n")
-        return 130
-    except MemoryError:
-        sys.stderr.write("error: out of memory (try a lower --resolution-level)\n")
-        return 2
-    except Exception as exc:  # a bug or an environment failure: still one line unless debugging
-        if os.environ.get("UNIK3D_DEBUG"):
+        return interrupted()
+    except BaseException as exc:
+        if _Sigint.received:
+            return interrupted()
+        if isinstance(exc, UniK3DError):
+            sys.stderr.write(f"error: {_one_line(exc)}\n")
+            return 2
+        if isinstance(exc, MemoryError):
+            sys.stderr.write("error: out of memory (try a lower --resolution-level)\n")
+            return 2
+        if not isinstance(exc, Exception) or os.environ.get("UNIK3D_DEBUG"):
             raise
+        # a bug or an environment failure: still one line unless debugging
         sys.stderr.write(f"error: unexpected {type(exc).__name__}: {_one_line(exc)} "
                          "(set UNIK3D_DEBUG=1 for a traceback)\n")
         return 1
@@ -99,4 +141,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the run has ended and said how
+    sys.exit(code)

@@ -45,6 +45,11 @@ def pixel_grid(height: int, width: int, device: torch.device | str | None = None
     return torch.stack([u.expand(height, width), v[:, None].expand(height, width)], dim=-1)
 
 
+# Focal lengths and principal points beyond this many pixels are no camera (a 2000 mm lens on
+# 2 µm pixels is 1e6 px); they only make every ray the optical axis.
+MAX_PIXELS = 1e6
+
+
 class Camera:
     """Base class: `params[0:4]` = fx, fy, cx, cy (dummies for Spherical)."""
 
@@ -78,6 +83,9 @@ class Camera:
         if not (p[0] > 0 and p[1] > 0):
             raise UniK3DError(f"{self.name} camera: focal lengths fx, fy must be positive, got "
                               f"{p[0].item():g}, {p[1].item():g}")
+        if max(abs(float(v)) for v in p[:4]) > MAX_PIXELS:
+            raise UniK3DError(f"{self.name} camera: fx, fy, cx, cy must be within {MAX_PIXELS:g} pixels, "
+                              f"got {', '.join(f'{float(v):g}' for v in p[:4])}")
 
     def _new(self, params: torch.Tensor) -> "Camera":
         cam = object.__new__(type(self))

@@ -6,9 +6,12 @@ failed run never leaves a partial or stale-looking result behind.
 """
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
-from contextlib import ExitStack
+import signal
+import threading
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -22,36 +25,73 @@ Progress = Callable[[str, float], None]
 
 
 def check_output(path: str | os.PathLike, what: str = "output") -> Path:
-    """An output path whose folder exists and which is not itself a folder."""
+    """An output path whose folder exists and can really be written, and which is not itself a
+    folder nor something other than a plain file (a device, a pipe)."""
     if not isinstance(path, (str, os.PathLike)) or not os.fspath(path).strip():
         raise UniK3DError(f"{what}: expected a file path, got {path!r}")
-    out = Path(path).expanduser()
+    out = Path(os.path.realpath(Path(path).expanduser()))
     if out.is_dir():
         raise UniK3DError(f"{out}: {what} is a folder, expected a file path")
+    if out.exists() and not out.is_file():
+        raise UniK3DError(f"{out}: {what} exists and is not a plain file (a device, pipe or socket)")
     if not out.parent.is_dir():
         raise UniK3DError(f"{out}: {what} folder {out.parent} does not exist")
-    if not os.access(out.parent, os.W_OK):
-        raise UniK3DError(f"{out}: {what} folder {out.parent} is not writable")
+    _probe(out, what)
     return out
 
 
+def _probe(out: Path, what: str) -> None:
+    """Create and remove a file beside `out`: permissions say nothing for root, nor for
+    read-only file systems, /proc or /sys, so only a real write tells."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=out.parent)
+    except OSError as exc:
+        why = {errno.ENOENT: "it takes no new files", errno.EROFS: "read-only file system",
+               errno.EACCES: "permission denied", errno.EPERM: "not permitted",
+               errno.ENOSPC: "no space left"}.get(exc.errno, exc.strerror or str(exc))
+        raise UniK3DError(f"{out}: {what} cannot be written in {out.parent} ({why})") from None
+    os.close(fd)
+    os.remove(probe)
+
+
+def _same(a: Path, b: Any) -> bool:
+    if not isinstance(b, (str, os.PathLike)):
+        return False
+    b = Path(b).expanduser()
+    if not b.exists():
+        return False
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
+
+
 def check_outputs(out: str | os.PathLike, ply: str | os.PathLike | None = None,
-                  image: Any = None) -> tuple[Path, Path | None]:
-    """The npz (and ply) output paths, checked; neither may be the input image file."""
+                  image: Any = None, inputs: Mapping[str, Any] | None = None) -> tuple[Path, Path | None]:
+    """The npz (and ply) output paths, checked; neither may be an input file (the image, or
+    any of `inputs`: {option: path}) nor the other one."""
     out_path = check_output(out, "output")
     ply_path = check_output(ply, "ply output") if ply is not None else None
-    if isinstance(image, (str, os.PathLike)):
-        source = Path(image).expanduser().resolve()
-        for path in (out_path, ply_path):
-            if path is not None and path.resolve() == source:
-                raise UniK3DError(f"{path}: output would overwrite the input image")
+    if ply_path is not None and (ply_path == out_path or _same(out_path, ply_path)):
+        raise UniK3DError(f"{out_path}: --out and --ply name the same file")
+    sources = {"the input image": image, **(inputs or {})}
+    for option, path in (("--out", out_path), ("--ply", ply_path)):
+        for label, source in sources.items():
+            if path is not None and _same(path, source):
+                raise UniK3DError(f"{path}: {option} would overwrite the input ({label})")
     return out_path, ply_path
 
 
-def check_level(level: Any) -> int:
-    """resolution_level: an integer from -1 (official unset default) to 9."""
-    if isinstance(level, bool) or not isinstance(level, int) or not -1 <= level <= 9:
-        raise UniK3DError(f"resolution_level {level!r} is not an integer from -1 to 9")
+def check_level(level: Any, whole_band: bool = True) -> int:
+    """resolution_level: an integer from 0 to 9, or -1 (the official unset default: the whole
+    band) where `whole_band`."""
+    low = -1 if whole_band else 0
+    if isinstance(level, str) and level.strip().lstrip("-").isdigit():
+        level = int(level)
+    if isinstance(level, bool) or not isinstance(level, int) or not low <= level <= 9:
+        if whole_band:
+            raise UniK3DError(f"resolution_level {level!r} is not an integer from -1 to 9")
+        raise UniK3DError(f"resolution level must be an integer 0–9, got {level!r}")
     return level
 
 
@@ -132,14 +172,34 @@ def write_outputs(arrays: Mapping[str, np.ndarray], out: Path, ply: Path | None 
             write_ply(tmp_ply, arrays["points"], arrays["image"], arrays["confidence"])
             moves.append((tmp_ply, ply))
         done: list[Path] = []
-        try:
-            for tmp, final in moves:
-                os.replace(tmp, final)
-                done.append(final)
-        except OSError as exc:
-            for final in done:  # all or nothing
-                final.unlink(missing_ok=True)
-            raise UniK3DError(f"{final}: cannot write ({exc.strerror or exc})") from None
+        with _sigint_held():
+            try:
+                for tmp, final in moves:
+                    os.replace(tmp, final)
+                    done.append(final)
+            except OSError as exc:
+                for final in done:  # all or nothing
+                    final.unlink(missing_ok=True)
+                raise UniK3DError(f"{final}: cannot write ({exc.strerror or exc})") from None
+
+
+@contextmanager
+def _sigint_held():
+    """Ctrl-C waits while the outputs are renamed into place (all of them, or none): the
+    KeyboardInterrupt comes right after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if held and previous is signal.default_int_handler:
+        raise KeyboardInterrupt
+    if held and callable(previous):
+        previous(signal.SIGINT, None)
 
 
 def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray,

@@ -27,8 +27,10 @@ def output_size(group: str, width: int, height: int) -> tuple[int, int]:
     return width, height
 
 
-def _pinhole(rng: np.random.Generator, width: int, height: int) -> dict:
-    hfov = math.radians(rng.uniform(30.0, 120.0))
+def _pinhole(rng: np.random.Generator, width: int, height: int, fov_deg: float | None = None) -> dict:
+    hfov = math.radians(rng.uniform(30.0, 120.0))   # drawn anyway: the rest stays what rng makes
+    if fov_deg is not None:
+        hfov = math.radians(fov_deg)
     lens = 0.5 * SENSOR_WIDTH_MM / math.tan(0.5 * hfov)
     # Principal point up to ±8 % of the image width off centre (Blender shift is a fraction of the
     # larger side).
@@ -122,9 +124,9 @@ def _pano(width: int, height: int) -> dict:
 def sample_camera(rng: np.random.Generator, group: str, width: int, height: int,
                   lens: str | None = None, fov_deg: float | None = None) -> dict:
     """A random camera of `group` for a W×H image (`lens` forces a fisheye panorama type,
-    `fov_deg` its field of view)."""
+    `fov_deg` the field of view of a fisheye, or the horizontal one of a pinhole)."""
     if group == "pinhole":
-        spec = _pinhole(rng, width, height)
+        spec = _pinhole(rng, width, height, fov_deg)
     elif group == "fisheye":
         kind = lens or FISHEYE_TYPES[int(rng.integers(len(FISHEYE_TYPES)))]
         fov = math.radians(rng.uniform(120.0, 220.0) if fov_deg is None else fov_deg)

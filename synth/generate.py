@@ -84,8 +84,8 @@ class Session:
                lens: str | None = None, layout: str | None = None,
                fov_deg: float | None = None, tilt: tuple[float, float] | None = None) -> tuple[dict, dict]:
         """Build, render and read back sample `index`; returns (arrays, info). `lens`, `layout`
-        ("room"/"outdoor"), `fov_deg` (fisheye) and `tilt` ((pitch, roll) in radians) pin what is
-        otherwise drawn at random."""
+        ("room"/"outdoor"), `fov_deg` (a fisheye's, a pinhole's horizontal) and `tilt` ((pitch,
+        roll) in radians) pin what is otherwise drawn at random."""
         rng = np.random.default_rng([seed, index])
         spec, layout, facts, builder = self.build(rng, group, size, lens, layout, fov_deg)
         width, height = spec["size"]

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -192,7 +193,16 @@ def _compile(camera_data: Any) -> None:
         if "ERROR" in kind:
             messages.append(message)
 
-    osl.update_custom_camera_shader(camera_data, report)
+    # Cycles compiles the shader text through temporary .osl/.oso files and leaves the .oso
+    # behind (17 KB in the system temp folder per build): here they go to a folder of this
+    # compile's own, removed after.
+    scratch = tempfile.mkdtemp(prefix="unik3d_osl_")
+    saved, tempfile.tempdir = tempfile.tempdir, scratch
+    try:
+        osl.update_custom_camera_shader(camera_data, report)
+    finally:
+        tempfile.tempdir = saved
+        shutil.rmtree(scratch, ignore_errors=True)
     if messages or not camera_data.custom_bytecode:
         raise AddonError("exact camera rig: the OSL camera shader did not compile: "
                          + ("; ".join(messages) or "no bytecode"))

@@ -144,7 +144,9 @@ def _fuse(args, meta_path, scene, ply_path: str | None) -> None:
 
 
 def say(message: str) -> None:
-    print(f"unik3d video: {message}", file=sys.stderr, flush=True)
+    # One write per line: a Ctrl-C between a line and its newline would join the next one to it.
+    sys.stderr.write(f"unik3d video: {message}\n")
+    sys.stderr.flush()
 
 
 def _progress(start: float):

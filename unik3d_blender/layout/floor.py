@@ -83,20 +83,42 @@ def _plane_from(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return n, h
 
 
-def _refine(pts: np.ndarray, n: np.ndarray, h: float, tol: np.ndarray, dist: np.ndarray,
-            abs_tol: float, lnorm: np.ndarray, cos_agree: float, rounds: int = 5):
-    """Least-squares plane (weighted SVD) on the inliers of (n, h), a few rounds; the band of
-    inliers narrows to three times their robust relative spread, so that things standing on the
-    floor (boxes, skirting) do not tilt an accurate plane. Returns (n, h, inliers within the
-    final band)."""
-    band = tol
-    inl = (np.abs(pts @ n + h) < band) & (np.abs(lnorm @ n) >= cos_agree)
+def _band(pts: np.ndarray, n: np.ndarray, rel: float | np.ndarray, abs_tol: float) -> np.ndarray:
+    """Each point's inlier band about the plane with normal `n`: what a relative depth error
+    `rel` does to its distance from the plane. Moving p along its ray by rel·|p| changes n·p + h
+    by rel·(n·p), so the band is rel·|n·p| (= rel·h for a point on the plane): the same near
+    the camera and 30 m away, however grazing the ray. A band of rel·|p| instead would, on a
+    street seen at grazing angles, take in a kerb 15 cm up at 8 m and tilt the plane."""
+    return np.maximum(abs_tol, rel * np.abs(pts @ n))
+
+
+def _closeness(pts: np.ndarray, n: np.ndarray, h: float, rel_tol: float, abs_tol: float,
+               lnorm: np.ndarray, cos_agree: float) -> float:
+    """Σ (1 − (residual / band)²) over the points within the band that agree with the plane."""
+    r = np.abs(pts @ n + h) / _band(pts, n, rel_tol, abs_tol)
+    near = (r < 1.0) & (np.abs(lnorm @ n) >= cos_agree)
+    return float(np.sum(1.0 - r[near] ** 2))
+
+
+def _refine(pts: np.ndarray, n: np.ndarray, h: float, rel_tol: float, dist: np.ndarray,
+            abs_tol: float, lnorm: np.ndarray, cos_agree: float, rounds: int = 10):
+    """Least-squares plane (weighted SVD) on the inliers of (n, h), a few rounds. Each round
+    fits the closer half of the inliers (least trimmed squares: the surface most of them lie on
+    wins over a near-coplanar neighbour inside the band, a kerb or a rug), and the band narrows
+    to three times their robust spread in relative depth, so that things standing on the floor
+    do not tilt an accurate plane. Returns (n, h, inliers within the final band)."""
+    agree = np.abs(lnorm @ n) >= cos_agree
+    residual = np.abs(pts @ n + h)
+    inl = (residual < _band(pts, n, rel_tol, abs_tol)) & agree
+    depth_err = residual / np.maximum(np.abs(pts @ n), 1e-9)
+    core = inl & (depth_err <= np.median(depth_err[inl])) if inl.any() else inl
+    rel = rel_tol
     for _ in range(rounds):
-        if inl.sum() < 3:
+        if core.sum() < 3:
             break
-        q = pts[inl]
+        q = pts[core]
         # Far points carry larger absolute errors (the prediction's error grows with distance).
-        w = 1.0 / np.maximum(dist[inl], 1e-3)
+        w = 1.0 / np.maximum(dist[core], 1e-3)
         c = (q * w[:, None]).sum(0) / w.sum()
         _, _, vt = np.linalg.svd((q - c) * np.sqrt(w)[:, None], full_matrices=False)
         m = vt[2]
@@ -106,11 +128,17 @@ def _refine(pts: np.ndarray, n: np.ndarray, h: float, tol: np.ndarray, dist: np.
         if hh <= 0:
             break
         n, h = m, hh
-        rel = np.abs(pts @ n + h) / dist
-        spread = 1.4826 * float(np.median(rel[inl]))
-        band = np.minimum(tol, np.maximum(abs_tol, 3.0 * spread * dist))
-        inl = (rel * dist < band) & (np.abs(lnorm @ n) >= cos_agree)
-    return n, h, inl
+        agree = np.abs(lnorm @ n) >= cos_agree
+        residual = np.abs(pts @ n + h)
+        depth_err = residual / np.maximum(np.abs(pts @ n), 1e-9)
+        inl = (residual < _band(pts, n, rel_tol, abs_tol)) & agree
+        if inl.sum() < 3:
+            break
+        median = float(np.median(depth_err[inl]))
+        rel = min(rel_tol, 3.0 * 1.4826 * median)
+        inl &= residual < _band(pts, n, rel, abs_tol)
+        core = inl & (depth_err <= median)
+    return n, h, inl, rel
 
 
 def local_normals(grid: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -158,8 +186,10 @@ def fit_floor(points: np.ndarray, confidence: np.ndarray | None = None, *, up: n
               normal_tol_deg: float = 30.0, seed: int = 0) -> FloorFit:
     """The floor plane of an (H,W,3) point grid (OpenCV frame, metres); see the module docstring.
 
-    A point is an inlier within max(abs_tol, rel_tol · its distance) of the plane: predicted
-    depth errors grow with distance. Deterministic for a given `seed`."""
+    A point is an inlier when moving it along its ray by a relative depth error of at most
+    `rel_tol` (or `abs_tol` metres) puts it on the plane: predicted depth errors grow with
+    distance, and at a grazing angle such an error moves a point mostly along the plane
+    (`_band`). Deterministic for a given `seed`."""
     grid = np.asarray(points, np.float64)
     if grid.ndim != 3 or grid.shape[-1] != 3:
         raise ValueError(f"points must be H×W×3, got shape {grid.shape}")
@@ -186,29 +216,62 @@ def fit_floor(points: np.ndarray, confidence: np.ndarray | None = None, *, up: n
         idx = rng.choice(idx, max_points, replace=False)
     pts = flat[idx]
     dist = np.linalg.norm(pts, axis=1)
-    tol = np.maximum(abs_tol, rel_tol * dist)
     # Points whose own surface is tilted against a candidate cannot be its inliers: zero band.
     lnorm = np.nan_to_num(local_normals(grid, ok).reshape(-1, 3)[idx])
     cos_agree = math.cos(math.radians(normal_tol_deg))
-    counts = np.empty(len(normals), np.int64)
+    # Each candidate's closeness (see `_closeness`) orders the refinement: a triple across a kerb
+    # gives a plane with more points within the band than the road's own, but closer to fewer.
+    counts = np.empty(len(normals), np.float64)
+    # float32 and in place: this ranking is most of the fit's time, and needs no more precision.
+    pts_t, lnorm_t = pts.T.astype(np.float32), lnorm.T.astype(np.float32)
     for lo in range(0, len(normals), 64):   # (64, N) residuals at a time keeps memory small
-        r = np.abs(normals[lo:lo + 64] @ pts.T + heights[lo:lo + 64, None])
-        agree = np.abs(normals[lo:lo + 64] @ lnorm.T) >= cos_agree
-        counts[lo:lo + 64] = ((r < tol[None, :]) & agree).sum(axis=1)
+        block = normals[lo:lo + 64].astype(np.float32)
+        along = block @ pts_t
+        band = np.abs(along)
+        band *= rel_tol
+        np.maximum(band, abs_tol, out=band)
+        along += heights[lo:lo + 64, None].astype(np.float32)
+        np.abs(along, out=along)
+        along /= band
+        np.square(along, out=along)
+        np.subtract(1.0, along, out=along)
+        np.maximum(along, 0.0, out=along)              # 1 − (residual / band)², 0 outside
+        along *= np.abs(block @ lnorm_t) >= cos_agree
+        counts[lo:lo + 64] = along.sum(axis=1)
 
     # Refine the strongest distinct candidates (a triple's plane is rough), then score again.
     refined: list[tuple[np.ndarray, float, np.ndarray]] = []
-    for i in np.argsort(-counts):
-        if len(refined) >= candidates or counts[i] < 3:
+    spreads: list[float] = []
+    for visited, i in enumerate(np.argsort(-counts)):
+        if len(refined) >= candidates or counts[i] < 3 or visited >= 8 * candidates:
             break
-        if any(abs(heights[i] - h) < 0.05 * h and np.dot(normals[i], n) > 0.996 for n, h, _ in refined):
-            continue   # the same plane again
-        n, h, inl = _refine(pts, normals[i], float(heights[i]), tol, dist, abs_tol, lnorm, cos_agree)
+        # The same plane again when it and a refined plane share most of their points: by
+        # points, not by height and angle, since a plane tilted by a degree across a kerb and
+        # the road's own plane are that close and yet different surfaces.
+        agree_i = np.abs(lnorm @ normals[i]) >= cos_agree
+        duplicate = False
+        for (n, h, inl), rel in zip(refined, spreads):
+            if np.dot(normals[i], n) > 0.95 and abs(heights[i] - h) < 0.3 * h:
+                # Its points in the refined plane's own final band: a compromise across a kerb
+                # holds two strips there, the road's own plane all of the road.
+                own = (np.abs(pts @ normals[i] + heights[i]) < _band(pts, normals[i], rel, abs_tol)) & agree_i
+                if (own & inl).sum() > 0.8 * (own | inl).sum():
+                    duplicate = True
+                    break
+        if duplicate:
+            continue
+        n, h, inl, rel = _refine(pts, normals[i], float(heights[i]), rel_tol, dist, abs_tol, lnorm, cos_agree)
         if np.dot(n, up) >= cos_max:
             refined.append((n, h, inl))
+            spreads.append(rel)
     if not refined:
         return FloorFit(False, reason=f"the planes found are tilted more than {max_tilt_deg:.0f}° from the camera's up")
-    sizes = np.array([inl.sum() for _, _, inl in refined])
+    # Scored by how close their points lie, not by how many lie within the band (MSAC), in the
+    # band of the tightest plane found: a plane tilted to take in a kerb and the road beside it
+    # holds more points within 2 % than the road's own plane, but lies close to fewer of them.
+    tight = min(spreads)
+    sizes = np.array([_closeness(pts, n, h, tight, abs_tol, lnorm, cos_agree) for n, h, _ in refined])
+    counts = np.array([inl.sum() for _, _, inl in refined])
     best = int(np.argmax(sizes))
     nb, hb, _ = refined[best]
     # Of planes nearly parallel to the best with at least a third of its support, the lowest:
@@ -217,12 +280,12 @@ def fit_floor(points: np.ndarray, confidence: np.ndarray | None = None, *, up: n
     _, _, inl_b = refined[best]
     pick = [k for k, (n, h, inl) in enumerate(refined)
             if k == best or (np.dot(n, nb) > math.cos(math.radians(10.0)) and sizes[k] >= sizes[best] / 3
-                             and h > 1.03 * hb and (inl & inl_b).sum() < 0.2 * sizes[k])]
+                             and h > 1.03 * hb and (inl & inl_b).sum() < 0.2 * counts[k])]
     k = max(pick, key=lambda j: refined[j][1])
     n, h, inl = refined[k]
     rms = float(np.sqrt(np.mean((pts[inl] @ n + h) ** 2))) if inl.any() else float("nan")
     # Support is counted in the full band, so that it means the same for exact and noisy points.
-    count = int(((np.abs(pts @ n + h) < tol) & (np.abs(lnorm @ n) >= cos_agree)).sum())
+    count = int(((np.abs(pts @ n + h) < _band(pts, n, rel_tol, abs_tol)) & (np.abs(lnorm @ n) >= cos_agree)).sum())
     return FloorFit(True, normal=np.asarray(n, np.float64), height=float(h),
                     inliers=int(round(count * total / len(pts))), share=count / len(pts), rms=rms)
 

@@ -476,9 +476,11 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
     metas = []
     for path in sorted(cache_dir.glob("frames_*.json")):
         meta = load_meta(path)
-        if not meta or meta.get("version") != META_VERSION:
+        if meta is None:
             continue
-        metas.append((path, cache_check.check_meta(meta, path)))
+        if cache_check.check_meta(meta, path).get("version") != META_VERSION:
+            continue
+        metas.append((path, meta))
     if not metas:
         raise AddonError(f"{cache_dir}: no finished chunks to combine")
     metas.sort(key=lambda pm: pm[1]["settings"]["video_frames"][0])
