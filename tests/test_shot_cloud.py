@@ -184,7 +184,7 @@ def test_a_mesh_too_fine_for_the_set_is_refused_with_nothing_made(bpy_fresh, tmp
     scene, summary = _shot(tmp_path, truth)
     monkeypatch.setattr(fuse_mesh, "MAX_VOXELS", 1000)  # stands for a set far larger than memory
     before = _scene_counts()
-    with pytest.raises(AddonError, match="more than 1,000 voxels of 0.050 m after 1 frames; use a larger"):
+    with pytest.raises(AddonError, match="more than 1,000 voxels of 0.05 m after 1 frames; use a larger"):
         shot_cloud.fuse_shot(summary["meta"], scene, every=1, voxel=VOXEL, mesh=True, mesh_voxel=VOXEL)
     assert _scene_counts() == before
 

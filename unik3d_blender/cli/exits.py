@@ -88,6 +88,11 @@ def interrupted() -> bool:
     return _STATE.received
 
 
+def interrupted_after_writing() -> bool:
+    """Whether the run's outputs were in place when Ctrl-C came (or none has come yet)."""
+    return _STATE.written
+
+
 def mark_written() -> None:
     """The run's outputs are all in place (an interrupt from here on says so)."""
     _STATE.written = True

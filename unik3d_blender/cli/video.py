@@ -238,7 +238,7 @@ def _run(args, options: ShotOptions, staging: Staging) -> int:
     import bpy
 
     from ..video import reconstruct_video
-    from ..video.shot import Cancelled, lens_note
+    from ..video.shot import Cancelled
 
     video = Path(args.video).resolve()
     if not video.exists():
@@ -267,18 +267,35 @@ def _run(args, options: ShotOptions, staging: Staging) -> int:
                                     on_progress=_progress(start), job_out=holder, options=options)
     except (KeyboardInterrupt, Cancelled):
         job = holder.get("job")
-        done = job.done if job is not None else 0
-        tidy.after_failure(done)
-        total = f" of {job.total}" if job is not None else ""
-        kept = (f"; the {done} frames done are kept in {cache_dir}: run the same command again to resume"
-                if done else "")
-        raise exits.Interrupted(f"interrupted after {done}{total} frames; nothing written{kept}") from None
+        tidy.after_failure(job.done if job is not None else 0)
+        raise _interrupted(job, cache_dir) from None
     except BaseException:
         job = holder.get("job")
         tidy.after_failure(job.done if job is not None else 0)
         raise
     tidy.after_failure(summary["done"])   # the worker's emptied work folder
     job = holder["job"]
+    try:
+        return _finish(args, job, summary, scene, clip, staging, video, out)
+    except KeyboardInterrupt:
+        if exits.interrupted_after_writing():
+            raise
+        raise _interrupted(job, cache_dir) from None
+
+
+def _interrupted(job, cache_dir: Path) -> exits.Interrupted:
+    """Ctrl-C during a shot: no .blend, and the frames done stay in the cache for a resume."""
+    done = job.done if job is not None else 0
+    total = f" of {job.total}" if job is not None else ""
+    frames = f"{done}{total} frame" + ("" if (job.total if job is not None else done) == 1 else "s")
+    kept = (f"; the frames done are kept in {cache_dir}: run the same command again to resume"
+            if done else "")
+    return exits.Interrupted(f"interrupted after {frames}; nothing written{kept}")
+
+
+def _finish(args, job, summary: dict, scene, clip, staging: Staging, video: Path, out: Path) -> int:
+    """The shot's scene (scale solve, fusion, timeline, plate), saved and put in place."""
+    from ..video.shot import lens_note
     objects = summary["objects"]
     if not objects:
         raise AddonError("no frames were reconstructed")

@@ -83,19 +83,27 @@ def _plane_from(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return n, h
 
 
-def _band(pts: np.ndarray, n: np.ndarray, rel: float | np.ndarray, abs_tol: float) -> np.ndarray:
-    """Each point's inlier band about the plane with normal `n`: what a relative depth error
-    `rel` does to its distance from the plane. Moving p along its ray by rel·|p| changes n·p + h
-    by rel·(n·p), so the band is rel·|n·p| (= rel·h for a point on the plane): the same near
-    the camera and 30 m away, however grazing the ray. A band of rel·|p| instead would, on a
-    street seen at grazing angles, take in a kerb 15 cm up at 8 m and tilt the plane."""
-    return np.maximum(abs_tol, rel * np.abs(pts @ n))
+def _band(along: np.ndarray, rel: float, abs_tol: float) -> np.ndarray:
+    """Each point's inlier band about a plane with normal n, from `along` = |n·p|: what a
+    relative depth error `rel` does to its distance from the plane. Moving p along its ray by
+    rel·|p| changes n·p + h by rel·(n·p), so the band is rel·|n·p| (= rel·h for a point on the
+    plane): the same near the camera and 30 m away, however grazing the ray. A band of rel·|p|
+    instead would, on a street seen at grazing angles, take in a kerb 15 cm up at 8 m and tilt
+    the plane."""
+    return np.maximum(abs_tol, rel * along)
+
+
+def _terms(pts: np.ndarray, n: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(|n·p|, |n·p + h|) of every point."""
+    along = pts @ n
+    return np.abs(along), np.abs(along + h)
 
 
 def _closeness(pts: np.ndarray, n: np.ndarray, h: float, rel_tol: float, abs_tol: float,
                lnorm: np.ndarray, cos_agree: float) -> float:
     """Σ (1 − (residual / band)²) over the points within the band that agree with the plane."""
-    r = np.abs(pts @ n + h) / _band(pts, n, rel_tol, abs_tol)
+    along, residual = _terms(pts, n, h)
+    r = residual / _band(along, rel_tol, abs_tol)
     near = (r < 1.0) & (np.abs(lnorm @ n) >= cos_agree)
     return float(np.sum(1.0 - r[near] ** 2))
 
@@ -106,13 +114,13 @@ def _refine(pts: np.ndarray, n: np.ndarray, h: float, rel_tol: float, dist: np.n
     fits the closer half of the inliers (least trimmed squares: the surface most of them lie on
     wins over a near-coplanar neighbour inside the band, a kerb or a rug), and the band narrows
     to three times their robust spread in relative depth, so that things standing on the floor
-    do not tilt an accurate plane. Returns (n, h, inliers within the final band)."""
-    agree = np.abs(lnorm @ n) >= cos_agree
-    residual = np.abs(pts @ n + h)
-    inl = (residual < _band(pts, n, rel_tol, abs_tol)) & agree
-    depth_err = residual / np.maximum(np.abs(pts @ n), 1e-9)
-    core = inl & (depth_err <= np.median(depth_err[inl])) if inl.any() else inl
+    do not tilt an accurate plane. Returns (n, h, inliers within the final band, that band as
+    a relative depth error)."""
     rel = rel_tol
+    along, residual = _terms(pts, n, h)
+    inl = (residual < _band(along, rel_tol, abs_tol)) & (np.abs(lnorm @ n) >= cos_agree)
+    depth_err = residual / np.maximum(along, 1e-9)
+    core = inl & (depth_err <= np.median(depth_err[inl])) if inl.any() else inl
     for _ in range(rounds):
         if core.sum() < 3:
             break
@@ -128,16 +136,18 @@ def _refine(pts: np.ndarray, n: np.ndarray, h: float, rel_tol: float, dist: np.n
         if hh <= 0:
             break
         n, h = m, hh
-        agree = np.abs(lnorm @ n) >= cos_agree
-        residual = np.abs(pts @ n + h)
-        depth_err = residual / np.maximum(np.abs(pts @ n), 1e-9)
-        inl = (residual < _band(pts, n, rel_tol, abs_tol)) & agree
+        along, residual = _terms(pts, n, h)
+        depth_err = residual / np.maximum(along, 1e-9)
+        inl = (residual < _band(along, rel_tol, abs_tol)) & (np.abs(lnorm @ n) >= cos_agree)
         if inl.sum() < 3:
             break
         median = float(np.median(depth_err[inl]))
         rel = min(rel_tol, 3.0 * 1.4826 * median)
-        inl &= residual < _band(pts, n, rel, abs_tol)
-        core = inl & (depth_err <= median)
+        inl &= residual < _band(along, rel, abs_tol)
+        settled = inl & (depth_err <= median)
+        if np.array_equal(settled, core):
+            break   # the same points again: the same plane
+        core = settled
     return n, h, inl, rel
 
 
@@ -248,18 +258,16 @@ def fit_floor(points: np.ndarray, confidence: np.ndarray | None = None, *, up: n
         # The same plane again when it and a refined plane share most of their points: by
         # points, not by height and angle, since a plane tilted by a degree across a kerb and
         # the road's own plane are that close and yet different surfaces.
-        agree_i = np.abs(lnorm @ normals[i]) >= cos_agree
-        duplicate = False
-        for (n, h, inl), rel in zip(refined, spreads):
-            if np.dot(normals[i], n) > 0.95 and abs(heights[i] - h) < 0.3 * h:
-                # Its points in the refined plane's own final band: a compromise across a kerb
-                # holds two strips there, the road's own plane all of the road.
-                own = (np.abs(pts @ normals[i] + heights[i]) < _band(pts, normals[i], rel, abs_tol)) & agree_i
-                if (own & inl).sum() > 0.8 * (own | inl).sum():
-                    duplicate = True
-                    break
-        if duplicate:
-            continue
+        near = [(inl, rel) for (n, h, inl), rel in zip(refined, spreads)
+                if np.dot(normals[i], n) > 0.95 and abs(heights[i] - h) < 0.3 * h]
+        if near:
+            along, residual = _terms(pts, normals[i], float(heights[i]))
+            agree_i = np.abs(lnorm @ normals[i]) >= cos_agree
+            # Its points in the refined plane's own final band: a compromise across a kerb
+            # holds two strips there, the road's own plane all of the road.
+            if any(((own := (residual < _band(along, rel, abs_tol)) & agree_i) & inl).sum() > 0.8 * (own | inl).sum()
+                   for inl, rel in near):
+                continue
         n, h, inl, rel = _refine(pts, normals[i], float(heights[i]), rel_tol, dist, abs_tol, lnorm, cos_agree)
         if np.dot(n, up) >= cos_max:
             refined.append((n, h, inl))
@@ -285,7 +293,8 @@ def fit_floor(points: np.ndarray, confidence: np.ndarray | None = None, *, up: n
     n, h, inl = refined[k]
     rms = float(np.sqrt(np.mean((pts[inl] @ n + h) ** 2))) if inl.any() else float("nan")
     # Support is counted in the full band, so that it means the same for exact and noisy points.
-    count = int(((np.abs(pts @ n + h) < _band(pts, n, rel_tol, abs_tol)) & (np.abs(lnorm @ n) >= cos_agree)).sum())
+    along, residual = _terms(pts, n, h)
+    count = int(((residual < _band(along, rel_tol, abs_tol)) & (np.abs(lnorm @ n) >= cos_agree)).sum())
     return FloorFit(True, normal=np.asarray(n, np.float64), height=float(h),
                     inliers=int(round(count * total / len(pts))), share=count / len(pts), rms=rms)
 

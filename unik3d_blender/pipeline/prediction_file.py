@@ -114,9 +114,9 @@ def load_prediction_file(path: str | os.PathLike) -> Prediction:
 
 def attach_image(pred: Prediction, image_path: str) -> None:
     """Show the photo at `image_path` with a prediction that carries no pixels of its own (the
-    materials and the camera background need them). Its size must be the prediction's."""
-    if pred.image is not None:
-        return
+    materials and the camera background need them). Its size must be the prediction's; with
+    pixels of its own, the prediction must still be of this photo (its size, or the size turned
+    by a quarter: the worker applies EXIF orientation, Blender does not)."""
     import bpy
 
     from ..geometry.materials import image_pixels_u8
@@ -125,9 +125,12 @@ def attach_image(pred: Prediction, image_path: str) -> None:
     except RuntimeError as exc:
         raise AddonError(f"{image_path}: Blender cannot read this image ({str(exc).splitlines()[0]})") from None
     try:
-        if tuple(img.size) != (pred.width, pred.height):
-            raise AddonError(f"{image_path}: the image is {img.size[0]}×{img.size[1]} but the prediction "
+        size = tuple(img.size)
+        own = pred.image is not None and size[::-1] == (pred.width, pred.height)
+        if size != (pred.width, pred.height) and not own:
+            raise AddonError(f"{image_path}: the image is {size[0]}×{size[1]} but the prediction "
                              f"is {pred.width}×{pred.height}")
-        pred.image = image_pixels_u8(img)
+        if pred.image is None:
+            pred.image = image_pixels_u8(img)
     finally:
         bpy.data.images.remove(img)
