@@ -4,7 +4,7 @@ leftovers, Ctrl-C at each stage, out-of-bounds values, messages — run against 
 (`python -m unik3d_blender PHOTO`, also `--from-prediction`), the video command, `--combine` and
 `python -m model`, each in a folder of its own with its own temp folder and process group.
 
-    python bench/bench_promise.py [--pattern P] [--cli C] [--name TEXT] [--work DIR]
+    python bench/bench_promise.py [--pattern P] [--cli C] [--name TEXT] [--work DIR] [--show]
 
 Prints each case as kept or BROKEN (with what broke), then the counts per pattern and command
 line. Needs torch and the bpy module; fixture weights stand in for a checkpoint.
@@ -30,6 +30,7 @@ def main() -> int:
     parser.add_argument("--cli", choices=CLIS)
     parser.add_argument("--name", default="", help="only cases whose name contains this")
     parser.add_argument("--work", default=None, help="keep the case folders here (default: a temp folder)")
+    parser.add_argument("--show", action="store_true", help="also print each case's last stderr line")
     args = parser.parse_args()
     chosen = [c for c in cases() if (args.pattern in (None, c.pattern)) and (args.cli in (None, c.cli))
               and args.name in c.name]
@@ -41,7 +42,8 @@ def main() -> int:
         if not weights.exists():
             write_fixture("vits", weights)
         fx = make_fixtures(work / "fixtures", weights)
-        results = run_all(work / "cases", fx, chosen, say=lambda line: print(line, flush=True))
+        results = run_all(work / "cases", fx, chosen, say=lambda line: print(line, flush=True),
+                          show=args.show)
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)

@@ -158,8 +158,9 @@ class Result:
 
 
 def run_case(case: Case, folder: Path, fx: Path) -> Result:
-    """Run `case` in the empty folder `folder` and judge it."""
-    folder.mkdir(parents=True, exist_ok=True)
+    """Run `case` in `folder` (emptied first) and judge it."""
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
     if case.setup is not None:
         case.setup(folder, fx)
     env = _env(folder)
@@ -493,7 +494,7 @@ def cases() -> list[Case]:
             "image --preview over the photo",
             "input = output",
             "image",
-            [*IMG, "-o", "{d}/r.blend", "--preview", "{d}/pin.png"],
+            ["{d}/pin.png", *W, "-o", "{d}/r.blend", "--preview", "{d}/pin.png"],
             setup=_copy("pin.png"),
             needle="--preview would overwrite the input (the image)",
         )
@@ -1384,7 +1385,7 @@ def cases() -> list[Case]:
     return out
 
 
-def run_all(base: Path, fx: Path, chosen: list[Case] | None = None, say=print) -> list[Result]:
+def run_all(base: Path, fx: Path, chosen: list[Case] | None = None, say=print, show: bool = False) -> list[Result]:
     results = []
     for k, case in enumerate(chosen if chosen is not None else cases()):
         result = run_case(case, base / f"case_{k:03d}", fx)
@@ -1393,4 +1394,7 @@ def run_all(base: Path, fx: Path, chosen: list[Case] | None = None, say=print) -
             f"{'kept  ' if result.kept else 'BROKEN'} [{case.pattern} / {case.cli}] {case.name}"
             + ("" if result.kept else f": {'; '.join(result.broken)}")
         )
+        if show:
+            lines = [line for line in result.stderr.splitlines() if line.strip()]
+            say(f"        {result.returncode}: {lines[-1] if lines else ''}")
     return results

@@ -158,3 +158,44 @@ def test_prediction_file_refuses_non_unit_rays(tmp_path):
     np.savez(path, rays=np.full((4, 5, 3), 2.0, np.float32), distance=np.ones((4, 5), np.float32))
     with pytest.raises(AddonError, match="'rays' must hold unit vectors"):
         load_prediction_file(path)
+
+
+# A street seen from the road at grazing angles (synth.layout_scenes.street_prediction: road
+# between pavements a kerb higher, parked cars, buildings; ray-cast, so no model error): a 90°
+# pinhole pitched up 20° sees the ground only in the lower quarter of the frame, 5 to 80 m away.
+# The fit must be exact there as everywhere: an inlier band proportional to a point's distance
+# (2 % of 30 m is 60 cm) took in the pavements and the car bodies and tilted the plane.
+@pytest.mark.parametrize("seed, height, pitch, fov, yaw", [
+    (0, 1.6, 20.0, 90.0, 8.0), (4, 1.6, 20.0, 90.0, 8.0), (1, 5.0, 20.0, 90.0, 0.0),
+    (1, 8.0, 28.0, 110.0, 0.0), (0, 3.0, 10.0, 60.0, 15.0), (1, 1.2, 20.0, 110.0, 15.0)])
+def test_floor_exact_on_a_grazing_street(seed, height, pitch, fov, yaw):
+    from synth.layout_scenes import street_prediction
+    from unik3d_blender.layout import floor
+    rays, distance, up, truth = street_prediction(seed, height, hfov_deg=fov, pitch_deg=pitch, yaw_deg=yaw)
+    points = rays * distance[..., None]
+    with np.errstate(invalid="ignore"):
+        ground = np.abs(points @ up + truth) < 0.2     # the road and the pavements
+    assert floor.MIN_SUPPORT <= ground.mean() < 0.3 and not ground[: rays.shape[0] // 2].any()
+    fit = floor.fit_floor(points)
+    assert fit.enough()
+    assert math.degrees(math.acos(min(1.0, float(fit.normal @ up)))) < 0.01
+    assert abs(fit.height - truth) < 1e-4 * truth
+
+
+def test_street_through_the_command_line_stands_the_rig_on_the_road(bpy_fresh, tmp_path):
+    from synth.layout_scenes import street_prediction
+    from synth.writer import write_png
+    rays, distance, up, truth = street_prediction(0, 1.6)
+    np.savez(tmp_path / "street.npz", rays=rays, distance=distance)
+    write_png(tmp_path / "street.png", np.full(distance.shape + (3,), 128, np.uint8))
+    out = tmp_path / "street.blend"
+    res = _cli(str(tmp_path / "street.png"), "--from-prediction", str(tmp_path / "street.npz"), "--align", "floor",
+               "--exact-rig", "never", "-o", str(out), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "camera 1.60 m above it" in res.stderr
+    bpy_fresh.ops.wm.open_mainfile(filepath=str(out))
+    cam = next(o for o in bpy_fresh.data.objects if o.type == "CAMERA")
+    m = np.array(cam.matrix_world, np.float64)
+    assert abs(m[2, 3] - truth) < 1e-3
+    up_world = m[:3, :3] @ (np.diag([1.0, -1.0, -1.0]) @ up)
+    assert math.degrees(math.acos(min(1.0, float(up_world[2])))) < 0.01

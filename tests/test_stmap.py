@@ -141,3 +141,13 @@ def test_cli_stmap(gt_cases, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert sorted(os.listdir(maps)) == ["plate_Camera_redistort.exr", "plate_Camera_undistort.exr"]
     assert "ST-maps written" in res.stderr
+    # The maps are written before the .blend is saved, so the file says which pinhole they
+    # undistort to: the camera's unik3d_stmap_pinhole (fx, fy, cx, cy, width, height).
+    import bpy
+
+    from unik3d_blender.camera.stmap_files import read_exr
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "o.blend"))
+    cam = bpy.data.objects["plate Camera"]
+    fx, fy, cx, cy, w, h = cam["unik3d_stmap_pinhole"]
+    assert fx > 0 and fy > 0 and (w, h) == (160, 120) and 0 < cx < w and 0 < cy < h
+    assert read_exr(str(maps / "plate_Camera_undistort.exr")).shape[:2] == (h, w)
