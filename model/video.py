@@ -101,7 +101,7 @@ def probe(source: Source) -> VideoInfo:
         # carry a picture; decoding then confirms every requested frame exists.
         count = len(_packet_index(container, stream, path)[0])
         if count == 0:
-            raise UniK3DError(f"{path}: zero frames")
+            raise UniK3DError(f"{path}: zero frames (none decodes: the file is cut short, or not a movie)")
         width, height = int(stream.codec_context.width), int(stream.codec_context.height)
         if width <= 0 or height <= 0:
             raise UniK3DError(f"{path}: unsupported video codec {stream.codec_context.name} "

@@ -1084,8 +1084,7 @@ def cases() -> list[Case]:
             "combine",
             [*COMB, "-o", "{d}/shot.blend"],
             setup=_cache_edit(_truncate("frames_000002-000002.attrs", 10)),
-            expect=0,
-            made=("shot.blend", "cache/shot.*"),
+            needle="colours for 0 of 1 frames",
         )
     )
     for cli, base, target in (

@@ -212,29 +212,30 @@ def check_stabilise(value: Any) -> str:
     return choices.check(value, choices.STABILISE, "stabilise")
 
 
-def check_scale(value: Any, what: str = "scale", bounds: tuple[float, float] = SCALE_RANGE) -> float | None:
-    """None, or a finite number within `bounds` (a factor, or with other bounds a distance in
-    metres)."""
+def _bounded(value: Any, bounds: tuple[float, float], not_positive: str, outside: str) -> float | None:
+    """None, or `value` as a float when it is a finite number within `bounds`; the messages
+    take {value} (as given) and {low} / {high}."""
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-        raise AddonError(f"{what} must be a positive number, got {value!r}")
+        raise AddonError(not_positive.format(value=repr(value)))
     low, high = bounds
     if not low <= value <= high:
-        raise AddonError(f"{what} must be between {low:g} and {high:g}, got {value:g}")
+        raise AddonError(outside.format(value=f"{value:g}", low=f"{low:g}", high=f"{high:g}"))
     return float(value)
+
+
+def check_scale(value: Any, what: str = "scale", bounds: tuple[float, float] = SCALE_RANGE) -> float | None:
+    """None, or a finite number within `bounds` (a factor, or with other bounds a distance in
+    metres)."""
+    return _bounded(value, bounds, f"{what} must be a positive number, got {{value}}",
+                    f"{what} must be between {{low}} and {{high}}, got {{value}}")
 
 
 def check_voxel(value: Any, what: str = "voxel size") -> float | None:
     """None, or a voxel edge in metres within VOXEL_RANGE."""
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-        raise AddonError(f"{what} {value!r} must be more than 0 m")
-    low, high = VOXEL_RANGE
-    if not low <= value <= high:
-        raise AddonError(f"{what} {value:g} m must be between {low:g} and {high:g} m")
-    return float(value)
+    return _bounded(value, VOXEL_RANGE, f"{what} {{value}} must be more than 0 m",
+                    f"{what} {{value}} m must be between {{low}} and {{high}} m")
 
 
 def check_step_fits(step: int | None, height: int, width: int, what: str) -> None:

@@ -83,3 +83,17 @@ def check_pc2(path: str | os.PathLike, n_vertices: int, samples: int) -> None:
         first = np.fromfile(path, dtype="<f4", count=n_vertices * 3, offset=pc2.HEADER_SIZE)
         if not np.isfinite(first).any():
             raise AddonError(f"{path.name}: the point cache's first frame has no finite position")
+
+
+def check_attrs(path: str | os.PathLike, n_vertices: int, samples: int) -> None:
+    """A chunk's colours and confidence beside its PC2 (`attrs.py`), when it has them: a record
+    for every frame. (A chunk without the file, made before they were kept, is fine: its frames
+    get grey and no confidence.)"""
+    from .attrs import record_dtype
+    path = Path(path)
+    if not path.exists():
+        return
+    have = path.stat().st_size // record_dtype(n_vertices).itemsize
+    if have < samples:
+        raise AddonError(f"{path.name}: colours for {have} of {samples} frames (the file is cut short); "
+                         "run the chunk again to remake it")

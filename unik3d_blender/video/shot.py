@@ -501,6 +501,8 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
             raise AddonError(f"{path.name}: chunk starts at frame {s['video_frames'][0]}, "
                              f"expected {frames[-1] + s['step']} (gap or overlap)")
         cache_check.check_pc2(path.with_suffix(".pc2"), Grid(*meta["grid"]).n_vertices, len(meta["records"]))
+        cache_check.check_attrs(attrs.path_for(path.with_suffix(".pc2")), Grid(*meta["grid"]).n_vertices,
+                                len(meta["records"]))
         frames += s["video_frames"]
         timeline += s["timeline"]
         records += meta["records"]
