@@ -6,8 +6,10 @@ anything is touched. No bpy here: the command lines check before Blender is load
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
+import tempfile
 from typing import Any, Iterable
 
 import numpy as np
@@ -263,3 +265,57 @@ def check_distances(distance: np.ndarray, source: str) -> None:
         lo, hi = float(np.min(d, where=finite, initial=np.inf)), float(np.max(d, where=finite, initial=0.0))
         raise AddonError(f"{source}: {count} distances lie outside {low:g}–{high:g} m (from {lo:.3g} to "
                          f"{hi:.3g} m); use NaN where there is no surface")
+
+
+def check_up_axis(value: Any) -> str:
+    """"Z" | "Y" (any case): the up axis of the files handed to other packages."""
+    return choices.check(value, choices.UP_AXIS, "up axis")
+
+
+def check_output_file(path: str | os.PathLike, what: str, suffixes: Iterable[str] = ()) -> str:
+    """An output file's absolute path (a link followed to the file it names, which is what gets
+    replaced), refused in one line when it cannot be one: a wrong ending (when `suffixes` are
+    given), a folder, something that is not a plain file (a device, a pipe: renaming over it
+    would replace it), a file that cannot be overwritten, a folder that is missing or cannot
+    really be written (`probe_folder`)."""
+    suffixes = tuple(suffixes)
+    path = os.path.realpath(os.path.abspath(os.path.expanduser(os.fspath(path))))
+    if suffixes and not path.lower().endswith(suffixes):
+        raise AddonError(f"{path}: the {what} must end in {' or '.join(suffixes)}")
+    if os.path.isdir(path):
+        raise AddonError(f"{path}: the {what} is a directory")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise AddonError(f"{path}: the {what} exists and is not a plain file (a device, pipe or socket)")
+    folder = os.path.dirname(path)
+    if not os.path.isdir(folder):
+        raise AddonError(f"{path}: folder {folder} for the {what} does not exist")
+    probe_folder(folder, f"{path}: the {what}")
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise AddonError(f"{path}: the {what} cannot be overwritten (permission denied)")
+    return path
+
+
+def check_output_folder(path: str | os.PathLike, what: str) -> str:
+    """An existing output folder that can really be written: its absolute path."""
+    folder = os.path.realpath(os.path.abspath(os.path.expanduser(os.fspath(path))))
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise AddonError(f"{folder}: the {what} folder is a file, not a folder")
+    if not os.path.isdir(folder):
+        raise AddonError(f"{folder}: the {what} folder does not exist")
+    probe_folder(folder, f"{folder}: the {what} folder")
+    return folder
+
+
+def probe_folder(folder: str, subject: str) -> None:
+    """Create and remove a file in `folder`, so that a folder nothing can be written to is
+    refused before any work: permissions say nothing for root, nor for read-only file systems,
+    `/proc` or `/sys`. `subject` opens the message ("<path>: the PLY")."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=folder)
+    except OSError as exc:
+        why = {errno.ENOENT: "it takes no new files", errno.EROFS: "read-only file system",
+               errno.EACCES: "permission denied", errno.EPERM: "not permitted",
+               errno.ENOSPC: "no space left"}.get(exc.errno, exc.strerror or str(exc))
+        raise AddonError(f"{subject} cannot be written in {folder} ({why})") from None
+    os.close(fd)
+    os.remove(probe)

@@ -11,13 +11,13 @@ they were.
 from __future__ import annotations
 
 import argparse
-import errno
 import os
 import shutil
 import tempfile
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
+from .. import validate
 from ..errors import AddonError
 from . import exits
 
@@ -56,48 +56,14 @@ def _needs_message(extra: Extra, group: tuple[str, ...]) -> str:
 
 
 def check_path(path: str, what: str, suffixes: Sequence[str] = ()) -> str:
-    """An output file's absolute path (a link followed to the file it names, which is what gets
-    replaced), refused in one line when it cannot be one: a wrong ending, a folder, something
-    that is not a plain file (a device, a pipe: renaming over it would replace it), a folder
-    that is missing or cannot really be written (`probe_folder`)."""
-    path = os.path.realpath(os.path.abspath(os.path.expanduser(path)))
-    if suffixes and not path.lower().endswith(tuple(suffixes)):
-        raise AddonError(f"{path}: the {what} must end in {' or '.join(suffixes)}")
-    if os.path.isdir(path):
-        raise AddonError(f"{path}: the {what} is a directory")
-    if os.path.exists(path) and not os.path.isfile(path):
-        raise AddonError(f"{path}: the {what} exists and is not a plain file (a device, pipe or socket)")
-    folder = os.path.dirname(path)
-    if not os.path.isdir(folder):
-        raise AddonError(f"{path}: folder {folder} for the {what} does not exist")
-    probe_folder(folder, f"{path}: the {what}")
-    return path
+    """An output file's absolute path, refused in one line when it cannot be one
+    (`validate.check_output_file`: also a folder nothing can really be written to)."""
+    return validate.check_output_file(path, what, suffixes)
 
 
 def check_folder(path: str, what: str) -> str:
     """An existing output folder that can really be written: its absolute path."""
-    folder = os.path.realpath(os.path.abspath(os.path.expanduser(path)))
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        raise AddonError(f"{folder}: the {what} folder is a file, not a folder")
-    if not os.path.isdir(folder):
-        raise AddonError(f"{folder}: the {what} folder does not exist")
-    probe_folder(folder, f"{folder}: the {what} folder")
-    return folder
-
-
-def probe_folder(folder: str, subject: str) -> None:
-    """Create and remove a file in `folder`, so that a folder nothing can be written to is
-    refused before any work: permissions say nothing for root, nor for read-only file systems,
-    `/proc` or `/sys`. `subject` opens the message ("<path>: the PLY")."""
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=folder)
-    except OSError as exc:
-        why = {errno.ENOENT: "it takes no new files", errno.EROFS: "read-only file system",
-               errno.EACCES: "permission denied", errno.EPERM: "not permitted",
-               errno.ENOSPC: "no space left"}.get(exc.errno, exc.strerror or str(exc))
-        raise AddonError(f"{subject} cannot be written in {folder} ({why})") from None
-    os.close(fd)
-    os.remove(probe)
+    return validate.check_output_folder(path, what)
 
 
 def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
