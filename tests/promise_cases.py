@@ -346,6 +346,8 @@ def cases() -> list[Case]:
         ("--prediction", "r.npz"),
         ("--camera-json", "r.json"),
         ("--export-camera", "r.abc"),
+        ("--passes", "r.exr"),
+        ("--export-scene", "r.usda"),
     ]
     for where, folder in UNWRITABLE.items():
         for opt, name in image_outputs:
@@ -392,6 +394,16 @@ def cases() -> list[Case]:
                 needle=f"{folder}/f.ply",
             )
         )
+        for opt, name in (("--passes", ""), ("--export-scene", "/s.usda")):
+            add(
+                Case(
+                    f"video {opt} under {folder}",
+                    "output path",
+                    "video",
+                    [*VID, opt, f"{folder}{name}", "-o", "{d}/v.blend"],
+                    needle=folder,
+                )
+            )
         add(
             Case(
                 f"combine -o under {folder}",

@@ -105,8 +105,10 @@ def test_passes_hold_the_ground_truth(bpy_fresh, gt_cases, tmp_path, name):
         ph = central_pinhole(camera_rays(made["camera"].data, w, h))
         front = surface & (points[..., 2] > 0.05 * dist)
         px = ph.project(points)
-        assert np.abs(ndc[..., 0][front] * w - px[..., 0][front]).max() < 1e-3
-        assert np.abs(ndc[..., 1][front] * h - px[..., 1][front]).max() < 1e-3
+        # P is float32: through a pinhole, rays up to 87° off its axis magnify that rounding
+        # (to ~1e-3 px; under 1e-4 px within 70°), whichever way the floor turned the rig.
+        assert np.abs(ndc[..., 0][front] * w - px[..., 0][front]).max() < 2e-3
+        assert np.abs(ndc[..., 1][front] * h - px[..., 1][front]).max() < 2e-3
 
 
 @pytest.mark.parametrize("name", ["room_pinhole", "outdoor_fisheye", "room_pano"])
