@@ -4,6 +4,7 @@ distances, and the bundled demo model's predictions of the same images (run thro
 true up), the camera-height error (%) and what `auto` decided, plus the fit's time.
 
     python bench/bench_floor.py [--count 12] [--seed 5] [--size 160x120] [--tilt 30] [--weights W]
+    python bench/bench_floor.py --street      (only the ray-cast street, no renders, no model)
 
 Samples cycle through pinhole / fisheye / panorama × room / outdoor with pitch and roll drawn
 within ±tilt degrees. The demo model is small and trained on synthetic scenes only: its figures
@@ -58,7 +59,11 @@ def main() -> None:
     parser.add_argument("--tilt", type=float, default=30.0)
     parser.add_argument("--weights", default=None, help="default: the bundled demo model")
     parser.add_argument("--resolution-level", type=int, default=9)
+    parser.add_argument("--street", action="store_true", help="only the ray-cast street summary")
     args = parser.parse_args()
+    if args.street:
+        street_summary()
+        return
 
     import torch
     torch.set_num_threads(2)
@@ -112,6 +117,37 @@ def main() -> None:
         print(f"oracle (the model's points on the true floor pixels, least squares): median normal error "
               f"{np.median(seen[:, 0]):.2f}°, median height error {np.median(seen[:, 1]):.1f} %")
     print(f"fit_floor on the model's {size[0]}×{size[1]} predictions: median {1000 * np.median(fit_times):.0f} ms")
+    street_summary()
+
+
+def street_summary() -> None:
+    """The ray-cast street of synth.layout_scenes (road between pavements a kerb higher, parked
+    cars, buildings; ground only low in the frame, at grazing angles) over camera heights,
+    pitches, fields of view, yaws and sizes: how many views with the ground in view the fit
+    gets exactly (ground truth: no model error)."""
+    import itertools
+
+    from synth.layout_scenes import street_prediction
+    from unik3d_blender.layout import floor
+    worst, exact, views, times = (0.0, 0.0), 0, 0, []
+    for seed, height, pitch, fov, yaw, size in itertools.product(
+            range(2), (1.2, 3.0, 8.0), (10.0, 20.0, 28.0), (60.0, 90.0, 110.0), (0.0, 15.0), ((160, 120), (480, 360))):
+        rays, distance, up, truth = street_prediction(seed, height, width=size[0], height=size[1], hfov_deg=fov,
+                                                      pitch_deg=pitch, yaw_deg=yaw)
+        pts = rays * distance[..., None]
+        with np.errstate(invalid="ignore"):
+            ground = np.abs(pts @ up + truth) < 0.2
+        if ground.mean() < floor.MIN_SUPPORT:
+            continue
+        views += 1
+        t = time.perf_counter()
+        tilt, height_err = errors(floor.fit_floor(pts), up, truth)
+        times.append(time.perf_counter() - t)
+        exact += bool(tilt < 0.01 and height_err < 0.01)
+        worst = (max(worst[0], tilt), max(worst[1], height_err))
+    print(f"GT street (ray-cast, {views} views with the ground in view): exact within 0.01° and 0.01 % "
+          f"{exact}/{views}, worst normal error {worst[0]:.4f}°, height error {worst[1]:.4f} %; "
+          f"fit median {1000 * np.median(times):.0f} ms")
 
 
 if __name__ == "__main__":
