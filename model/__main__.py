@@ -1,4 +1,6 @@
 """`python -m model --weights W --image I --out O.npz [--ply O.ply] ...`: one image → one .npz.
+`python -m model frames VIDEO --frames A-B --out DIR ...`: video frames → one .npz each
+(model/frames_cli.py).
 
 Exit status, as for every command line of this project: 0 success; 2 bad input or usage (one
 line `error: ...` on stderr, and no output file: results are written to a temporary file beside
@@ -71,27 +73,16 @@ def run(args: argparse.Namespace) -> None:
                          "--weights with an official UniK3D checkpoint (non-commercial licence)\n")
 
 
-class _Sigint:
-    """Ctrl-C as KeyboardInterrupt, remembered: whatever the interrupt turns into on its way out
-    (torch's import can make an ImportError of it), the run ends as interrupted."""
-    received = False
-
-    @classmethod
-    def handler(cls, signum, frame) -> None:
-        cls.received = True
-        raise KeyboardInterrupt
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    import signal
     from .threads import passive_openmp_waits
     passive_openmp_waits()   # before torch loads
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["frames"]:   # video frames → per-frame files (a farm node's Infer task)
+        from .frames_cli import main as frames_main
+        return frames_main(argv[1:])
     args = build_parser().parse_args(argv)
-    previous = signal.signal(signal.SIGINT, _Sigint.handler)
-    try:
-        return _ended(args)
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    from .exit_status import exit_status
+    return exit_status(lambda: run(args), interrupted=_interrupted_line(args.out))
 
 
 def _stamp(path: str) -> int | None:
@@ -101,43 +92,18 @@ def _stamp(path: str) -> int | None:
         return None
 
 
-def _ended(args: argparse.Namespace) -> int:
-    before = _stamp(args.out)
+def _interrupted_line(out: str):
+    """What a Ctrl-C says: the outputs are renamed into place all together
+    (runner.write_outputs), so a new --out means every output was written in full."""
+    before = _stamp(out)
 
-    def interrupted() -> int:
-        # The outputs are renamed into place all together (runner.write_outputs), so a new
-        # --out means every output was written in full.
-        after = _stamp(args.out)
-        written = after is not None and after != before
-        sys.stderr.write("error: interrupted after every output had been written (they are complete)\n"
-                         if written else "error: interrupted; nothing written\n")
-        return 130
+    def line() -> str:
+        after = _stamp(out)
+        if after is not None and after != before:
+            return "interrupted after every output had been written (they are complete)"
+        return "interrupted; nothing written"
 
-    try:
-        run(args)
-    except KeyboardInterrupt:
-        return interrupted()
-    except BaseException as exc:
-        if _Sigint.received:
-            return interrupted()
-        if isinstance(exc, UniK3DError):
-            sys.stderr.write(f"error: {_one_line(exc)}\n")
-            return 2
-        if isinstance(exc, MemoryError):
-            sys.stderr.write("error: out of memory (try a lower --resolution-level)\n")
-            return 2
-        if not isinstance(exc, Exception) or os.environ.get("UNIK3D_DEBUG"):
-            raise
-        # a bug or an environment failure: still one line unless debugging
-        sys.stderr.write(f"error: unexpected {type(exc).__name__}: {_one_line(exc)} "
-                         "(set UNIK3D_DEBUG=1 for a traceback)\n")
-        return 1
-    return 0
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text[:500] if text else type(exc).__name__
+    return line
 
 
 if __name__ == "__main__":

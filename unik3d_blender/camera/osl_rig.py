@@ -32,7 +32,7 @@ import numpy as np
 from .. import choices, compat
 from ..errors import AddonError
 from ..lens import ray_grid
-from ..lens.camera_fit import CameraFit
+from ..lens.camera_fit import CameraFit, RayField
 from .ray_map import NETWORK, map_image, rig_rays  # noqa: F401  (rig_rays: public here too)
 from .rays import fit_camera
 
@@ -60,6 +60,7 @@ def setup_camera(camera_data: Any, rays: Any, fit: CameraFit | None = None, *, e
     ≥ 4.5) or "NEVER". The parametric fit is stored on the camera either way, so
     `use_parametric` / `use_exact` can switch later. `net_rays` + `paddings` (the prediction's
     network-resolution rays) give the small "NETWORK" map, else the map is `rays` at full size.
+    `rays`: the (H, W, 3) field, or a `RayField` (a prediction sent as samples) with `net_rays`.
     Returns (fit, whether the rig is active).
     """
     if exact not in EXACT_MODES:
@@ -193,16 +194,15 @@ def _compile(camera_data: Any) -> None:
         if "ERROR" in kind:
             messages.append(message)
 
-    # Cycles compiles the shader text through temporary .osl/.oso files and leaves the .oso
-    # behind (17 KB in the system temp folder per build): here they go to a folder of this
-    # compile's own, removed after.
-    scratch = tempfile.mkdtemp(prefix="unik3d_osl_")
-    saved, tempfile.tempdir = tempfile.tempdir, scratch
+    # Cycles compiles an internal shader to a temporary .oso it never removes (checked with
+    # bpy 5.0.1): compile inside a folder of our own and remove that.
+    work = tempfile.mkdtemp(prefix="unik3d_osl_")
+    saved, tempfile.tempdir = tempfile.tempdir, work
     try:
         osl.update_custom_camera_shader(camera_data, report)
     finally:
         tempfile.tempdir = saved
-        shutil.rmtree(scratch, ignore_errors=True)
+        shutil.rmtree(work, ignore_errors=True)
     if messages or not camera_data.custom_bytecode:
         raise AddonError("exact camera rig: the OSL camera shader did not compile: "
                          + ("; ".join(messages) or "no bytecode"))
@@ -223,8 +223,13 @@ def build_exact_rig(camera_data: Any, rays: Any, fit: CameraFit | None = None, *
     if not compat.HAS_CUSTOM_CAMERA:
         raise AddonError("exact camera rig needs Blender 4.5 or newer (custom OSL cameras); "
                          "use the parametric camera")
-    arr = _check_rays(rays)
-    h, w = arr.shape[:2]
+    if isinstance(rays, RayField):   # a sampled prediction: the network map decides every ray
+        if net_rays is None:
+            raise AddonError("exact camera rig: a ray field known at some pixels only needs its network map")
+        arr, h, w = None, rays.height, rays.width
+    else:
+        arr = _check_rays(rays)
+        h, w = arr.shape[:2]
     if net_rays is not None:
         net, pads = ray_grid.check_net_map(net_rays, paddings, h, w, "exact camera rig")
         pixels = net_map_pixels(net)
