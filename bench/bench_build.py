@@ -24,7 +24,8 @@
    write), the add-on's read, the build's numpy and Blender steps — for the job as it runs
    (only the pixels the build reads travel, pipeline/transfer.py) and, interleaved in the same
    worker, as it ran before (every full-size array written, read back, built from); then the
-   command line itself on that photo, its own progress lines' `network 100%` → `built`.
+   command line itself on that photo, its own progress lines' `network 100%` → `built`, with
+   `--align level` (its default) and `auto` (the operator's: the floor fit's sub-grid travels too).
    Weights: --weights W, else the bundled demo model (the network's speed does not matter here).
    Goal: ≤ 1.5 s after the network for 12 MP.
 
@@ -391,12 +392,13 @@ def _full_run(photo: Path, weights: str | None, level: int, folder: Path) -> dic
             "end": t2 - build["build:1"], "mb": npz.stat().st_size / 1e6}
 
 
-def _cli_after_network(photo: Path, weights: str | None, level: int, folder: Path) -> tuple[float, str]:
+def _cli_after_network(photo: Path, weights: str | None, level: int, folder: Path,
+                       align: str = "level") -> tuple[float, str]:
     """`network 100%` → `built …` as the command line's own progress lines print them."""
     import re
     import subprocess
     cmd = [sys.executable, "-m", "unik3d_blender", str(photo), "-o", str(folder / "cli.blend"),
-           "--python", sys.executable, "--resolution-level", str(level)]
+           "--python", sys.executable, "--resolution-level", str(level), "--align", align]
     if weights:
         cmd += ["--weights", weights]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -439,9 +441,12 @@ def bench_worker(sizes: list[str], weights: str | None, level: int, runs: int = 
                       f"reply {b['reply']:.2f} + worker writes {sent} ({b['mb']:.0f} MB) {b['worker']:.2f} "
                       f"+ add-on reads it {b['read']:.2f} + build numpy (fit, mesh, cloud arrays) "
                       f"{b['numpy']:.2f} + Blender data {b['blender']:.2f} + rest {b['end']:.2f}")
-            after, line = _cli_after_network(photo, weights, level, tmp)
-            print(f"  {size} command line: network 100% -> {line.split(',')[0]}...: {after:.1f} s "
-                  f"(its progress lines, 0.1 s steps; goal <= 1.5 s) -> {'OK' if after <= 1.5 else 'OVER'}")
+            # level is the command line's default, auto the operator's (it fits the floor)
+            for align in ("level", "auto"):
+                after, line = _cli_after_network(photo, weights, level, tmp, align)
+                print(f"  {size} command line, --align {align}: network 100% -> {line.split(',')[0]}...: "
+                      f"{after:.1f} s (its progress lines, 0.1 s steps; goal <= 1.5 s) -> "
+                      f"{'OK' if after <= 1.5 else 'OVER'}")
     finally:
         worker_client.shutdown_all()
         shutil.rmtree(tmp, ignore_errors=True)

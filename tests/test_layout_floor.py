@@ -199,3 +199,32 @@ def test_street_through_the_command_line_stands_the_rig_on_the_road(bpy_fresh, t
     assert abs(m[2, 3] - truth) < 1e-3
     up_world = m[:3, :3] @ (np.diag([1.0, -1.0, -1.0]) @ up)
     assert math.degrees(math.acos(min(1.0, float(up_world[2])))) < 0.01
+
+
+def test_the_fit_reads_at_most_a_megapixel_and_every_pixel_below():
+    from unik3d_blender.layout import floor
+    rows, cols = floor.fit_pixels(3000, 4000)
+    step = rows[1] - rows[0]
+    assert len(rows) * len(cols) <= floor.FIT_PIXELS < (3000 // (step - 1)) * (4000 // (step - 1))
+    assert np.all(np.diff(rows) == step) and np.all(np.diff(cols) == step)
+    assert rows[-1] >= 3000 - step and cols[-1] >= 4000 - step       # the grid spans the whole photo
+    rows, cols = floor.fit_pixels(400, 600)
+    assert np.array_equal(rows, np.arange(400)) and np.array_equal(cols, np.arange(600))
+
+
+def test_the_build_fits_the_floor_on_its_sub_grid_exactly(bpy_fresh, monkeypatch):
+    """A photo larger than the fit's grid (here made so by a smaller limit): the rig still stands
+    exactly on the road of the grazing street."""
+    from synth.layout_scenes import street_prediction
+    from unik3d_blender.layout import floor
+    from unik3d_blender.pipeline import reconstruct
+    from unik3d_blender.prediction import Prediction
+    monkeypatch.setattr(floor, "FIT_PIXELS", 20_000)
+    rays, distance, up, truth = street_prediction(1, 5.0)
+    assert len(floor.fit_pixels(*distance.shape)[0]) < distance.shape[0]
+    made = reconstruct.build_from_prediction(Prediction.from_rays(rays, distance), "street", align="floor",
+                                             exact_rig="NEVER", outputs=("camera",))
+    m = np.array(made["camera"].matrix_world, np.float64)
+    assert abs(m[2, 3] - truth) < 1e-3 * truth
+    up_world = m[:3, :3] @ (np.diag([1.0, -1.0, -1.0]) @ up)
+    assert math.degrees(math.acos(min(1.0, float(up_world[2])))) < 0.01

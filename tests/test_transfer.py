@@ -170,12 +170,17 @@ def build(pred, options, name="photo") -> dict:
     return snapshot(reconstruct.build_from_prediction(pred, name, options=options))
 
 
-@pytest.mark.parametrize("kind,hw,pads,steps,align", [
-    ("pinhole", (300, 400), (0, 0, 0, 0), (3, 2), "auto"),     # > EVAL_PIXELS: the fit's sub-grids
-    ("fisheye", (240, 300), (0, 0, 12, 12), (4, 3), "level"),  # padded network map
-    ("panorama", (160, 320), (0, 0, 0, 0), (1, 1), "floor"),   # step 1: the grids are every pixel
+@pytest.mark.parametrize("kind,hw,pads,steps,align,floor_pixels", [
+    ("pinhole", (300, 400), (0, 0, 0, 0), (3, 2), "auto", None),     # > EVAL_PIXELS: the fit's sub-grids
+    ("pinhole", (300, 400), (0, 0, 0, 0), (3, 2), "floor", 30_000),  # the floor fit's own sub-grid
+    ("fisheye", (240, 300), (0, 0, 12, 12), (4, 3), "level", None),  # padded network map
+    ("panorama", (160, 320), (0, 0, 0, 0), (1, 1), "floor", None),   # step 1: the grids are every pixel
 ])
-def test_the_build_from_the_samples_is_the_build_from_the_full_file(tmp_path, kind, hw, pads, steps, align):
+def test_the_build_from_the_samples_is_the_build_from_the_full_file(tmp_path, monkeypatch, kind, hw, pads, steps,
+                                                                    align, floor_pixels):
+    if floor_pixels:
+        from unik3d_blender.layout import floor
+        monkeypatch.setattr(floor, "FIT_PIXELS", floor_pixels)
     arrays = predicted(kind, *hw, pads)
     options = ReconstructOptions(outputs=("mesh", "points", "camera", "rays"), mesh_step=steps[0],
                                  points_step=steps[1], exact_rig=EXACT, ray_map_dir=str(tmp_path),

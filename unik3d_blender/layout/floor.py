@@ -190,6 +190,22 @@ def _local_triples(ok: np.ndarray, count: int, rng: np.random.Generator, below: 
     return tri[good][:count]
 
 
+# The fit reads a regular sub-grid of at most this many pixels: it ranks 40,000 of them anyway,
+# and its local normals and triples want neighbours, not every pixel (exact on the grazing
+# street from 160x120 up). All of a 12 MP prediction took the fit ~10 s here, every 7th pixel
+# 0.15 s, and the worker then sends 3 MB of it instead of 190.
+FIT_PIXELS = 250_000
+
+
+def fit_pixels(height: int, width: int, most: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The (rows, cols) of a height × width prediction that `fit_floor` is given: every pixel up
+    to `most` pixels (default `FIT_PIXELS`), else every k-th row and column (the smallest k that
+    fits)."""
+    most = FIT_PIXELS if most is None else most
+    step = max(1, math.ceil(math.sqrt(height * width / most)))
+    return np.arange(0, height, step, dtype=np.int64), np.arange(0, width, step, dtype=np.int64)
+
+
 def fit_floor(points: np.ndarray, confidence: np.ndarray | None = None, *, up: np.ndarray = UP_CV,
               max_tilt_deg: float = MAX_TILT_DEG, rel_tol: float = 0.02, abs_tol: float = 0.005,
               iterations: int = 600, max_points: int = 40000, candidates: int = 8,

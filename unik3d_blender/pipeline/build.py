@@ -166,7 +166,8 @@ def _arrays(pred: PixelSource, outputs: tuple[str, ...], fit, mesh_step: int, po
             pre: Prebuilt | None, align: str = "level") -> _Arrays:
     """The numpy work, side by side in threads (numpy releases the GIL); touches no Blender data."""
     with ThreadPoolExecutor(max_workers=4) as pool:
-        floor_job = (pool.submit(floor.fit_floor, pred.full("points"), pred.full("confidence"))
+        floor_job = (pool.submit(floor.fit_floor, *(pred.values(k, *floor.fit_pixels(pred.height, pred.width))
+                                                    for k in ("points", "confidence")))
                      if align != "level" else None)
         fit_job = pool.submit(fit_camera, pred.ray_field()) if "camera" in outputs and fit is None else None
         geo_job = (pool.submit(mesh.grid_geometry, pred, mesh_step, pre is None or pre.mesh is None)

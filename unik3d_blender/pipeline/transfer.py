@@ -12,10 +12,11 @@ sent grows with the objects built, not with the photo.
 `sample_request` lists them, from the same functions the consumers read them through
 (`mesh.grid_pixels`, `points.cloud_pixels`, `camera_fit.sample_grids`, `ray_fan.fan_pixels`,
 `prediction.fov_grids`), so the two cannot drift apart: a value read but not sent is an
-AddonError naming it, never a silent difference. Full-size arrays are still sent where a
-consumer needs every pixel: the floor fit's points and confidence (`align` floor or auto), the
-photo when the worker could not hand over its decoded pixels, a grid of every pixel (step 1),
-and everything when some pixel is invalid (then the build is an ordinary full-size one).
+AddonError naming it, never a silent difference. The floor fit (`align` floor or auto) reads
+its own sub-grid of points and confidence (`floor.fit_pixels`). Full-size arrays are still sent
+where a consumer needs every pixel: the photo when the worker could not hand over its decoded
+pixels, a grid of every pixel (step 1), and everything when some pixel is invalid (then the
+build is an ordinary full-size one).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import numpy as np
 from ..camera import ray_fan
 from ..camera.rig import RAY_FAN_SAMPLES
 from ..geometry import mesh, points
+from ..layout import floor
 from ..lens import camera_fit
 from ..prediction import Prediction, SampledPrediction, fov_grids
 from .build import grid_steps
@@ -61,7 +63,9 @@ def sample_request(height: int, width: int, options: ReconstructOptions, out: st
             add(rows, cols, ("rays",))
     if "rays" in outputs:
         add(*ray_fan.fan_pixels(height, width, RAY_FAN_SAMPLES), ("rays",))
-    full = ["points", "confidence"] if options.align != "level" else []
+    if options.align != "level":
+        add(*floor.fit_pixels(height, width), ("points", "confidence"))
+    full: list[str] = []
     # A grid of every pixel (step 1) travels as full-size arrays, which then serve every other
     # grid of those keys too.
     every = (np.arange(height, dtype=np.int64).tobytes(), np.arange(width, dtype=np.int64).tobytes())
