@@ -336,6 +336,7 @@ def _modal_driver(bpy):
         # The operator's own methods, on a plain object (a registered operator can't be built here).
         _start_modal, modal, cancel = Op._start_modal, Op.modal, Op.cancel
         _show_progress, _finish_modal, _report_done = Op._show_progress, Op._finish_modal, Op._report_done
+        _report_batch, _report_notes = Op._report_batch, Op._report_notes
 
         def __init__(self) -> None:
             self.reports: list[tuple[str, str]] = []
@@ -403,7 +404,7 @@ def test_escape_cancels_kills_the_worker_and_builds_nothing(addon, fixture_check
     before = _snapshot(bpy)
     op, context, rec = _modal_driver(bpy)
     op._start_modal(context, kwargs)
-    worker = op._job.worker
+    worker = op._job.current.worker
     assert worker is not None and worker.alive()
     assert op.modal(context, _event('ESC')) == {'CANCELLED'}
     assert not worker.alive()

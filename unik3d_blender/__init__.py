@@ -12,6 +12,7 @@ import importlib
 # cheap and a headless script only pays for what it uses.
 _PUBLIC = {
     "reconstruct_image": "pipeline.reconstruct",
+    "reconstruct_images": "pipeline.reconstruct",
     "build_from_prediction": "pipeline.build",
     "ReconstructOptions": "pipeline.options",
     "Prediction": "prediction",
@@ -19,6 +20,7 @@ _PUBLIC = {
     "CameraFit": "lens.camera_fit",
     "camera_rays": "camera.rays",
     "ReconstructJob": "pipeline.job",
+    "BatchJob": "pipeline.batch",
     # A built UniK3D camera: exact OSL rig ⇄ parametric fit, and the official camera JSON.
     "set_exact_rig": "camera.rig",
     "write_camera_json": "camera.rig",

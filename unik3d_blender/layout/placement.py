@@ -8,7 +8,8 @@ What was done is recorded on the rig: `unik3d_align` ("floor" | "level"), `unik3
 (the sentence the operator and the CLI show), `unik3d_floor_plane` ([nx, ny, nz, h], OpenCV
 camera frame, h = the camera height above it in the rig's units), `unik3d_floor_share` (inlier
 share of the reliable points), `unik3d_camera_height`, and `unik3d_scale` (the product of all
-scale changes since the build).
+scale changes since the build). A rig moved aside in a row of several (`shift_rig`) records
+how far in `unik3d_row_offset` (world X, metres) until it is placed again.
 """
 from __future__ import annotations
 
@@ -71,6 +72,17 @@ def place(rig_obj: bpy.types.Object, fit: floor.FloorFit | None, chosen: str, no
             rig_obj["unik3d_floor_candidate"] = fit.as_plane() + [float(fit.share)]
     rig_obj["unik3d_align"] = chosen
     rig_obj["unik3d_align_note"] = note
+    if "unik3d_row_offset" in rig_obj:
+        del rig_obj["unik3d_row_offset"]   # placed anew: no longer moved aside in a row
+
+
+def shift_rig(rig_obj: bpy.types.Object, dx: float) -> None:
+    """Move the rig, and so everything of it, by `dx` metres along world X (side by side with
+    others: `row.py`)."""
+    matrix = np.array(rig_obj.matrix_world, np.float64)
+    matrix[0, 3] += float(dx)
+    _place(rig_obj, matrix)
+    rig_obj["unik3d_row_offset"] = float(rig_obj.get("unik3d_row_offset", 0.0)) + float(dx)
 
 
 def rig_of(obj: Any) -> bpy.types.Object:

@@ -1,6 +1,8 @@
 """The pipeline as scripts see it: image → UniK3D prediction (in the worker) → rig in the scene.
 
 * `reconstruct_image(image, ...)`: blocking, for scripts and the CLI.
+* `reconstruct_images([...], ...)`: several photos, one collection each, the model loaded once
+  (batch.py).
 * `build_from_prediction(pred, name, outputs, ...)` (build.py): no worker; builds the objects.
 * `ReconstructJob` (job.py): the same as `reconstruct_image`, non-blocking, for the operator.
 * `ReconstructOptions` (options.py): what a run is asked to do; its fields are the keyword
@@ -12,18 +14,21 @@ leaves it exactly as it was; if building fails halfway, whatever was created is 
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, Iterable
 
 import bpy
 
+from ..errors import AddonError
 from ..prediction import Prediction
 from ..validate import ALL_OUTPUTS, OUTPUTS
+from . import photos
+from .batch import BatchJob, BatchResult, OnPhoto
 from .build import Reconstruction, build_from_prediction
-from .job import Progress, ReconstructJob
+from .job import Progress, ReconstructJob, image_name
 from .options import ReconstructOptions
 
-__all__ = ["ALL_OUTPUTS", "DEMO_NOTE", "OUTPUTS", "Reconstruction", "ReconstructJob", "ReconstructOptions",
-           "build_from_prediction", "demo_note", "reconstruct_image"]
+__all__ = ["ALL_OUTPUTS", "DEMO_NOTE", "OUTPUTS", "BatchJob", "BatchResult", "Reconstruction", "ReconstructJob",
+           "ReconstructOptions", "build_from_prediction", "demo_note", "reconstruct_image", "reconstruct_images"]
 
 DEMO_NOTE = ("used the bundled DEMO model (small, trained on synthetic scenes only; its camera "
              "estimate is not reliable): for real photos choose an official UniK3D checkpoint "
@@ -56,3 +61,38 @@ def reconstruct_image(image: str | os.PathLike | bpy.types.Image, *, camera: Any
     job = ReconstructJob(image, camera=camera, scene=scene, progress=progress, prediction=prediction,
                          options=options, **option_fields)
     return job.run()
+
+
+def reconstruct_images(images: Iterable[str | os.PathLike | bpy.types.Image] | str | os.PathLike, *,
+                       camera: Any = None, scene: bpy.types.Scene | None = None,
+                       progress: Progress | None = None, on_photo: OnPhoto | None = None,
+                       skip_unreadable: bool = False, side_by_side: bool = True,
+                       options: ReconstructOptions | None = None, **option_fields: Any) -> BatchResult:
+    """Reconstruct several photos, each into its own collection exactly as `reconstruct_image`
+    makes it with the same options, the worker and its model loaded once. Returns one entry per
+    photo, in order (a `BatchResult`, a list of `Reconstruction`).
+
+    `images`: files and image datablocks; a folder stands for its photos and a glob pattern for
+    the files it matches (natural order). `camera`, the options and `progress` (called per photo)
+    as for `reconstruct_image`; `on_photo(index, count, name)` as each photo starts.
+    `keep_prediction`, for several photos, names a folder: each prediction is kept there as
+    `<photo name>.npz` (numbered .001, ... like the collections when two photos share a name).
+    Bad input is refused before any work; a photo that fails later stops the batch and takes
+    back everything built, unless `skip_unreadable`: the photo is then left out (its entry is
+    None, its name and reason in `result.skipped`). `side_by_side`: rigs that stay level are laid
+    out along world X instead of all at the origin (floor-aligned ones stay on their floor)."""
+    if isinstance(images, (str, os.PathLike)):
+        images = [images]
+    paths = photos.expand(images)
+    opts = ReconstructOptions.make(options, **option_fields)
+    keep = None
+    if opts.keep_prediction is not None and (len(paths) > 1 or os.path.isdir(opts.keep_prediction)):
+        folder = opts.keep_prediction
+        if not os.path.isdir(folder):
+            raise AddonError(f"{folder}: keep_prediction for several photos must be an existing folder")
+        names = photos.unique_names(image_name(p) for p in paths)
+        keep = [os.path.join(folder, f"{name}.npz") for name in names]
+        opts = ReconstructOptions.make(opts, keep_prediction=None)
+    batch = BatchJob(paths, camera=camera, scene=scene, progress=progress, on_photo=on_photo, keep=keep,
+                     skip_unreadable=skip_unreadable, side_by_side=side_by_side, options=opts)
+    return batch.run()

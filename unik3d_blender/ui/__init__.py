@@ -13,7 +13,7 @@ import sys
 
 import bpy
 
-from . import camera_ops, menus, operators, panels, preferences, runtime_ops
+from . import camera_ops, drop, menus, operators, panels, preferences, runtime_ops
 
 # Modules of other parts of the add-on that add UI, relative to this package; imported when the
 # add-on registers (they import this package's modules themselves).
@@ -26,6 +26,7 @@ _CLASSES = (
     *runtime_ops.CLASSES,
     *camera_ops.CLASSES,
     *panels.CLASSES,
+    *drop.CLASSES,
 )
 
 _registered_parts: list = []

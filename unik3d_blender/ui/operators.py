@@ -1,4 +1,4 @@
-"""Operators: Reconstruct Image, Check Worker, Download Weights.
+"""Operators: Reconstruct Image (one photo or several), Check Worker, Download Weights.
 
 Each one is a thin shell over plain functions: `execute()` runs synchronously (the bpy module and
 scripts, where modal timers never fire), `invoke()` from the UI goes modal so Blender stays usable,
@@ -6,11 +6,13 @@ with progress in the status bar and Esc to cancel.
 """
 from __future__ import annotations
 
+import os
 import threading
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
-from bpy.types import Operator, PropertyGroup
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, IntProperty, PointerProperty,
+                       StringProperty)
+from bpy.types import Operator, OperatorFileListElement, PropertyGroup
 
 from .. import choices
 from ..errors import AddonError
@@ -107,18 +109,38 @@ _RUNNING: dict = {"job": None}
 
 
 def running_job():
-    """The `reconstruct.ReconstructJob` the UI is running, or None."""
+    """The `BatchJob` (one photo or several) the UI is running, or None."""
     return _RUNNING.get("job")
 
 
+def _batch(kwargs: dict, images: list | None):
+    """A `BatchJob` for these photos (default: the one of `kwargs`) with the UI's kept
+    predictions, its requests and its keep targets (for `jobs.remember_all` once it ends)."""
+    from ..pipeline.batch import BatchJob
+    images = images or [kwargs["image"]]
+    requests = [dict(kwargs, image=image) for image in images]
+    cached, keep = jobs.plan_cache(requests)
+    fields = {k: v for k, v in kwargs.items() if k != "image"}
+    try:
+        batch = BatchJob(images, predictions=cached, keep=keep, skip_unreadable=True, **fields)
+    except BaseException:
+        jobs.remember_all(requests, keep, [None] * len(requests))
+        raise
+    return batch, requests, keep
+
+
 class UNIK3D_OT_reconstruct_image(Operator):
-    """Reconstruct a photo as a metric mesh, point cloud and camera with UniK3D"""
+    """Reconstruct photos as metric meshes, point clouds and cameras with UniK3D, one collection each"""
     bl_idname = "unik3d.reconstruct_image"
     bl_label = "Reconstruct Image"
     bl_options = {'REGISTER', 'UNDO'}
 
     __annotations__ = {
         **_reconstruct_props(owner_is_operator=True),
+        # Several photos, as Blender's importers take them: the file browser's multiple
+        # selection, or the files dropped onto the 3D View (drop.py).
+        "files": CollectionProperty(type=OperatorFileListElement, options={'HIDDEN', 'SKIP_SAVE'}),
+        "directory": StringProperty(subtype='DIR_PATH', options={'HIDDEN', 'SKIP_SAVE'}),
         "filter_glob": StringProperty(default=IMAGE_FILTER, options={'HIDDEN'}),
         "resolution_level": IntProperty(
             name="Resolution Level", min=-1, max=9, default=-1,
@@ -128,65 +150,84 @@ class UNIK3D_OT_reconstruct_image(Operator):
     }
 
     def draw(self, context) -> None:
+        names = [f.name for f in self.files if f.name]
+        if len(names) > 1:
+            shown = ", ".join(names[:3]) + (f", … ({len(names)} photos)" if len(names) > 3 else "")
+            self.layout.label(text=shown, icon='IMAGE_DATA')
         draw_reconstruct_options(self.layout, self, context, show_source=self.source == 'IMAGE')
         self.layout.prop(self, "resolution_level")
 
-    def _kwargs(self, context) -> dict:
-        return jobs.job_kwargs(context, self, resolution_level=self.resolution_level)
+    def _file_paths(self) -> list[str]:
+        """The photo files asked for: the file browser's (or a drop's) selection, else `filepath`."""
+        names = [f.name for f in self.files if f.name]
+        if names:
+            folder = self.directory or os.path.dirname(self.filepath)
+            return [jobs.absolute(os.path.join(folder, name)) for name in names]
+        return [self.filepath] if self.filepath else []
+
+    def _request(self, context) -> tuple[dict, list]:
+        """(the options as `job_kwargs` makes them for the first photo, every photo)."""
+        paths = self._file_paths() if self.source == 'FILE' else []
+        kwargs = jobs.job_kwargs(context, self, resolution_level=self.resolution_level,
+                                 filepath=paths[0] if paths else None)
+        return kwargs, [jobs.absolute(p) for p in paths] or [kwargs["image"]]
 
     def invoke(self, context, event):
         self.run_modal = not bpy.app.background
+        if any(f.name for f in self.files):
+            # Dropped onto the 3D View (or handed over by a script): the options, remembered
+            # from the last run, in a dialog first.
+            self.source = 'FILE'
+            if self.run_modal and context.window is not None:
+                count = sum(1 for f in self.files if f.name)
+                title = f"Reconstruct {count} Photos" if count > 1 else next(f.name for f in self.files if f.name)
+                return context.window_manager.invoke_props_dialog(self, title=title, confirm_text="Reconstruct")
+            return self.execute(context)
         if self.source == 'FILE' and not self.filepath:
-            context.window_manager.fileselect_add(self)  # execute() runs when a file is chosen
+            context.window_manager.fileselect_add(self)  # execute() runs when files are chosen
             return {'RUNNING_MODAL'}
         return self.execute(context)
 
     def execute(self, context):
         modal, self.run_modal = self.run_modal, False  # a redo (Adjust Last Operation) runs inline
         try:
-            kwargs = self._kwargs(context)
+            kwargs, images = self._request(context)
             if modal and context.window is not None:
-                return self._start_modal(context, kwargs)
-            created = self._run_blocking(kwargs)
+                return self._start_modal(context, kwargs, images)
+            result = self._run_blocking(kwargs, images)
         except AddonError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        self._report_done(created, context)
-        return {'FINISHED'}
+        return self._report_batch(result, context)
 
     # -- blocking: scripts, the bpy module, redo -----------------------------------------------------
-    @staticmethod
-    def _run_blocking(kwargs: dict) -> dict:
-        from ..pipeline import reconstruct
-        cached = jobs.cached_prediction(kwargs)
-        if cached:
-            return reconstruct.reconstruct_image(**dict(kwargs, prediction=cached, python=None))
-        keep = jobs.cache_target() if jobs.cache_key(kwargs) is not None else None
-        created = reconstruct.reconstruct_image(**kwargs, keep_prediction=keep)
-        if keep:
-            jobs.remember(kwargs, keep)
-        return created
+    def _run_blocking(self, kwargs: dict, images: list | None = None):
+        batch, requests, keep = _batch(kwargs, images)
+        try:
+            return batch.run()
+        finally:
+            jobs.remember_all(requests, keep, batch.result)
 
     # -- modal: the UI -----------------------------------------------------------------------------
-    def _start_modal(self, context, kwargs: dict):
-        from ..pipeline import reconstruct
+    def _start_modal(self, context, kwargs: dict, images: list | None = None):
         if running_job() is not None:
             raise AddonError("A UniK3D reconstruction is already running: wait for it, or press Esc")
-        cached = jobs.cached_prediction(kwargs)
-        if cached:
-            kwargs = dict(kwargs, prediction=cached, python=None)
-        keep = jobs.cache_target() if jobs.cache_key(kwargs) is not None and not cached else None
-        job = reconstruct.ReconstructJob(**kwargs, keep_prediction=keep)  # checks every input
-        job.start()
-        self._job, self._kwargs_used, self._kept = job, kwargs, keep
-        _RUNNING["job"] = job
+        batch, requests, keep = _batch(kwargs, images)
+        try:
+            batch.start()
+        except BaseException:
+            jobs.remember_all(requests, keep, batch.result)
+            raise
+        self._job, self._requests, self._kept = batch, requests, keep
+        _RUNNING["job"] = batch
         progress.begin(self, context)
         self._show_progress(context)
         return {'RUNNING_MODAL'}
 
     def _show_progress(self, context) -> None:
         text, fraction = jobs.status(self._job)
-        progress.show(context, f"{text} ({fraction:.0%}), Esc to cancel", fraction)
+        stop = "Esc to stop (finished photos stay)" if self._job.count > 1 else "Esc to cancel"
+        progress.show(context, f"{text} ({fraction:.0%}), {stop}", fraction)
         for area in context.screen.areas if context.screen else ():
             if area.type in {'VIEW_3D', 'IMAGE_EDITOR'}:
                 area.tag_redraw()
@@ -195,40 +236,73 @@ class UNIK3D_OT_reconstruct_image(Operator):
         progress.end(self, context)
         if _RUNNING.get("job") is self._job:
             _RUNNING["job"] = None
+        jobs.remember_all(self._requests, self._kept, self._job.result)
 
     def modal(self, context, event):
-        job = self._job
+        batch = self._job
         if progress.is_escape(event):
-            job.cancel()  # kills the worker; the next run starts a fresh one
+            batch.cancel()  # kills the worker (the next run starts a fresh one); finished photos stay
             self._finish_modal(context)
-            self.report({'WARNING'}, "UniK3D reconstruction cancelled")
-            return {'CANCELLED'}
+            return self._report_batch(batch.result, context)
         if not progress.is_tick(self, event):
             return {'PASS_THROUGH'}
-        state = job.poll()
-        if state in {"loading", "predicting"}:
+        try:
+            state = batch.poll()
+        except BaseException:
+            batch.cancel()
+            self._finish_modal(context)
+            raise
+        if state == "running":
             self._show_progress(context)
             return {'PASS_THROUGH'}
         self._finish_modal(context)
-        if state != "ready":
-            self.report({'ERROR'}, job.error or f"UniK3D reconstruction {state}")
-            return {'CANCELLED'}
-        try:
-            created = job.finish()
-        except AddonError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
-        if self._kept:
-            jobs.remember(self._kwargs_used, self._kept)
-        self._report_done(created, context)
-        return {'FINISHED'}  # bl_options UNDO: Blender pushes one undo step holding all new data
+        # FINISHED with the UNDO flag: Blender pushes one undo step holding every photo made.
+        return self._report_batch(batch.result, context)
 
     def cancel(self, context) -> None:
         # Blender ends the modal run itself (another file loaded, window closed): stop the job.
-        job = getattr(self, "_job", None)
-        if job is not None:
-            job.cancel()
+        batch = getattr(self, "_job", None)
+        if batch is not None:
+            batch.cancel()
             self._finish_modal(context)
+
+    # -- what the user is told ---------------------------------------------------------------------
+    def _report_batch(self, result, context) -> set:
+        """Report how a run ended; {'FINISHED'} when anything was made (one undo step for all of
+        it), else {'CANCELLED'}."""
+        made = result.made
+        if len(result) == 1:            # one photo: said as it always was
+            if made:
+                self._report_done(made[0], context)
+                return {'FINISHED'}
+            if result.stopped == "cancelled":
+                self.report({'WARNING'}, "UniK3D reconstruction cancelled")
+            else:
+                self.report({'ERROR'}, result.stopped or (result.skipped[0][1] if result.skipped else
+                                                          "UniK3D reconstruction failed"))
+            return {'CANCELLED'}
+        from ..pipeline.batch import naming
+        for name, message in result.skipped:
+            self.report({'WARNING'}, f"UniK3D: skipped {naming(name, message)}")
+        kept = ", ".join(f"'{m['collection'].name}'" for m in made)
+        if result.stopped == "cancelled":
+            self.report({'WARNING'}, f"UniK3D: stopped after {len(made)} of {len(result)} photos"
+                                     + (f"; kept {kept}" if made else ""))
+        elif result.stopped:
+            self.report({'ERROR'}, f"UniK3D: stopped after {len(made)} of {len(result)} photos: {result.stopped}")
+        if not made:
+            if not result.stopped:
+                self.report({'ERROR'}, f"UniK3D: none of the {len(result)} photos could be reconstructed")
+            return {'CANCELLED'}
+        from .show_result import show_result
+        hint = show_result(made, context)
+        for m in made:
+            if m.align_note:
+                self.report({'INFO'}, f"UniK3D: {m['collection'].name}: {m.align_note}")
+        self.report({'INFO'}, f"UniK3D: built {len(made)} of {len(result)} photos, in collections {kept}"
+                    + (f"; {hint}" if hint else ""))
+        self._report_notes(made[0])
+        return {'FINISHED'}
 
     def _report_done(self, created: dict, context) -> None:
         from .show_result import show_result
@@ -244,6 +318,9 @@ class UNIK3D_OT_reconstruct_image(Operator):
         if created.align_note:
             self.report({'INFO'}, f"UniK3D: {created.align_note}")
         self.report({'INFO'}, f"UniK3D: built {kinds or 'nothing'}{where}" + (f"; {hint}" if hint else ""))
+        self._report_notes(created)
+
+    def _report_notes(self, created) -> None:
         from ..pipeline.reconstruct import demo_note
         note = demo_note(created)
         if note:

@@ -14,12 +14,14 @@ def new_objects(created: dict) -> list:
     return [created[k] for k in OBJECT_KEYS if isinstance(created.get(k), bpy.types.Object)]
 
 
-def select_result(created: dict, view_layer=None) -> bpy.types.Object | None:
-    """Select exactly the new objects (everything else deselected) and make one active; returns
-    the active one, or None when none of them is in the view layer."""
+def select_result(created: dict | list[dict], view_layer=None) -> bpy.types.Object | None:
+    """Select exactly the new objects of one reconstruction or several (everything else
+    deselected) and make one of the last one's active; returns the active one, or None when
+    none of them is in the view layer."""
     view_layer = view_layer or bpy.context.view_layer
     view_layer.update()        # a collection linked just now is in the view layer after this
-    objects = [o for o in new_objects(created) if view_layer.objects.get(o.name) == o]
+    results = [created] if isinstance(created, dict) else list(created)
+    objects = [o for made in results for o in new_objects(made) if view_layer.objects.get(o.name) == o]
     if not objects:
         return None
     for obj in view_layer.objects:
@@ -27,7 +29,8 @@ def select_result(created: dict, view_layer=None) -> bpy.types.Object | None:
             obj.select_set(False, view_layer=view_layer)
     for obj in objects:
         obj.select_set(True, view_layer=view_layer)
-    active = next(created[k] for k in ACTIVE_ORDER if created.get(k) in objects)
+    last = next(made for made in reversed(results) if any(o in objects for o in new_objects(made)))
+    active = next(last[k] for k in ACTIVE_ORDER if last.get(k) in objects)
     view_layer.objects.active = active
     return active
 
@@ -69,9 +72,11 @@ def camera_hint(created: dict, scene) -> str:
             "(View > Cameras > Set Active Object as Camera)")
 
 
-def show_result(created: dict, context) -> str:
-    """Select, activate and frame the new objects; returns the camera hint for the report."""
+def show_result(created: dict | list[dict], context) -> str:
+    """Select, activate and frame the new objects (of one reconstruction or several); returns the
+    camera hint for the report (the last one's)."""
     view_layer = getattr(context, "view_layer", None)
     if view_layer is not None and select_result(created, view_layer) is not None:
         frame_selected(context)
-    return camera_hint(created, getattr(context, "scene", None))
+    last = created if isinstance(created, dict) else (list(created) or [{}])[-1]
+    return camera_hint(last, getattr(context, "scene", None))

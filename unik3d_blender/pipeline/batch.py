@@ -1,0 +1,283 @@
+"""Several photos in one go: each its own collection, exactly as a run of that photo alone makes
+it, with the same options, and the worker and its model loaded once for all of them.
+
+`BatchJob` runs one `ReconstructJob` after another; the worker registry hands each the worker
+the one before left running, with its weights loaded. Blocking: `run()` (scripts, the command
+line). Non-blocking, for a modal operator: `start()`, then `poll()` from its timer (a photo whose
+prediction is in is built inside `poll()`, on the main thread, and the next one started),
+`cancel()` at any time: the photo in progress is removed, finished ones stay.
+
+A photo that cannot be used: with `skip_unreadable`, a photo whose own input fails (a missing,
+empty or corrupt file, a prediction with nothing to build) is named in `skipped` and the rest go
+on; without it, the files are checked before any work and any failure stops the batch. What is
+common to every photo (options, camera, interpreter) is checked once, first, either way. A
+failure of the worker itself (it cannot start or load the weights, or it dies) stops the batch.
+When `run()` stops it takes back everything it built, so the file is as it was; a modal batch
+that stops keeps its finished photos (the operator's one undo step then holds them).
+
+Side by side: each rig that stays level is moved along world X, clear of the ones before
+(`layout/row.py`); a rig standing on its floor stays where the floor puts it.
+"""
+from __future__ import annotations
+
+import os
+from typing import Any, Callable, Sequence
+
+import bpy
+import numpy as np
+
+from .. import validate
+from ..camera import rig
+from ..errors import AddonError
+from ..layout import placement, row
+from ..worker import client as worker_client
+from .build import Reconstruction
+from .cleanup import Rollback
+from .job import Progress, ReconstructJob
+from .options import ReconstructOptions
+
+OnPhoto = Callable[[int, int, str], None]   # (index from 0, count, the photo's file name)
+
+
+class BatchResult(list):
+    """One entry per photo, in the order given: its `Reconstruction`, or None for a photo that
+    was skipped (`skipped`: (photo's file name, its one-line error) pairs) or not reached.
+    `stopped` says why the batch ended early ("cancelled", or the worker's error), "" when it
+    ran to the end."""
+
+    def __init__(self, count: int) -> None:
+        super().__init__([None] * count)
+        self.skipped: list[tuple[str, str]] = []
+        self.stopped = ""
+
+    @property
+    def made(self) -> list[Reconstruction]:
+        return [r for r in self if r is not None]
+
+
+def photo_label(image: Any) -> str:
+    """How messages name a photo: its file name, or the image datablock's name."""
+    if isinstance(image, bpy.types.Image):
+        return image.name
+    return os.path.basename(os.fspath(image)) or os.fspath(image)
+
+
+def naming(photo: str, message: str) -> str:
+    """A photo's error as one line that names the photo (most errors start with its path)."""
+    return message if photo in message else f"{photo}: {message}"
+
+
+class BatchJob:
+    """Several reconstructions, one after another. Construct (checks everything it can, touches
+    nothing), then `run()` or `start()` + `poll()` until it is no longer "running"; the photos'
+    results are in `result` (a `BatchResult`). `predictions` and `keep` give per photo a
+    prediction to build from (no network) and a file to keep the new prediction in."""
+
+    def __init__(self, images: Sequence[Any], *, camera: Any = None, scene: bpy.types.Scene | None = None,
+                 progress: Progress | None = None, on_photo: OnPhoto | None = None,
+                 predictions: Sequence[Any] | None = None, keep: Sequence[str | None] | None = None,
+                 skip_unreadable: bool = False, side_by_side: bool = True,
+                 options: ReconstructOptions | None = None, **option_fields: Any) -> None:
+        if isinstance(images, (str, os.PathLike, bpy.types.Image)):
+            images = [images]
+        self.images = list(images)
+        if not self.images:
+            raise AddonError("no photos to reconstruct")
+        opts = ReconstructOptions.make(options, **option_fields)
+        if opts.keep_prediction is not None and len(self.images) > 1:
+            raise AddonError("keep_prediction names one file: for several photos keep each "
+                             "prediction with `keep` (one path per photo)")
+        rig.check_supported(opts.exact_rig)
+        self.predictions = self._per_photo(predictions, "predictions")
+        self.keep = self._per_photo(keep, "keep")
+        # What every photo shares is checked once, here, so that a photo's own failure later
+        # can only be about that photo.
+        if camera is not None and not isinstance(camera, (bpy.types.Object, bpy.types.Camera)):
+            camera = validate.load_camera_json(camera)
+        if isinstance(camera, bpy.types.Object) and camera.type != "CAMERA":
+            raise AddonError(f"{camera.name}: not a camera object")
+        if opts.python is None and any(p is None for p in self.predictions):
+            opts = ReconstructOptions.make(opts, python=worker_client.default_python(opts.runtime_dir))
+        self.options, self.camera, self.scene = opts, camera, scene
+        self.progress = progress or (lambda stage, fraction: None)
+        self.on_photo = on_photo or (lambda index, count, name: None)
+        self.skip_unreadable = bool(skip_unreadable)
+        self.side_by_side = bool(side_by_side)
+        self.result = BatchResult(len(self.images))
+        self._unusable: set[int] = set()
+        for i, image in enumerate(self.images):
+            if isinstance(image, (str, os.PathLike)):
+                try:
+                    self.images[i] = validate.check_image_path(image)
+                except AddonError as exc:
+                    if not self.skip_unreadable:
+                        raise
+                    self._skip(i, str(exc))
+        self.state = "new"          # new → running → done | stopped | cancelled
+        self.index = -1             # the photo in progress (or last reached)
+        self.current: ReconstructJob | None = None
+        self._row = row.Row()
+
+    def _per_photo(self, values: Sequence[Any] | None, what: str) -> list:
+        if values is None:
+            return [None] * len(self.images)
+        values = list(values)
+        if len(values) != len(self.images):
+            raise AddonError(f"{what}: {len(values)} given for {len(self.images)} photos")
+        return values
+
+    # -- what the UI shows ---------------------------------------------------------------------------
+    @property
+    def count(self) -> int:
+        return len(self.images)
+
+    @property
+    def name(self) -> str:
+        """The file name of the photo in progress (or the last one reached)."""
+        return photo_label(self.images[max(self.index, 0)])
+
+    @property
+    def stage(self) -> str:
+        return self.current.stage if self.current is not None else ""
+
+    @property
+    def fraction(self) -> float:
+        return self.current.fraction if self.current is not None else 0.0
+
+    @property
+    def error(self) -> str | None:
+        return self.result.stopped or None
+
+    # -- one photo ---------------------------------------------------------------------------------
+    def _job(self, i: int) -> ReconstructJob:
+        opts = self.options if self.keep[i] is None else ReconstructOptions.make(self.options,
+                                                                                   keep_prediction=self.keep[i])
+        self.index = i
+        self.on_photo(i, self.count, photo_label(self.images[i]))
+        return ReconstructJob(self.images[i], camera=self.camera, scene=self.scene, progress=self.progress,
+                              prediction=self.predictions[i], options=opts)
+
+    def _skip(self, i: int, message: str) -> None:
+        self._unusable.add(i)
+        self.result.skipped.append((photo_label(self.images[i]), message))
+
+    @staticmethod
+    def _own_fault(job: ReconstructJob | None, starting: bool) -> bool:
+        """Whether a photo's failure was its own (skip it) rather than the worker's (stop)."""
+        if job is None:                 # its job could not be made: only its image is left to blame
+            return True
+        worker = job.worker
+        if worker is not None:          # the worker is up with the weights: the photo failed
+            return worker.alive() and worker.is_loaded(job.options.load_settings)
+        # No worker: built from a given prediction, or (non-blocking start) its pixels or
+        # camera rays could not be prepared, which comes before the worker is asked.
+        return job.prediction is not None or (starting and job.request is None)
+
+    def _failed(self, i: int, job: ReconstructJob | None, message: str, starting: bool) -> bool:
+        """Record a photo's failure; True when the batch goes on without it."""
+        if self.skip_unreadable and self._own_fault(job, starting):
+            self._skip(i, message)
+            return True
+        self.result.stopped = message
+        self.state = "stopped"
+        return False
+
+    def _done(self, i: int, job: ReconstructJob, made: Reconstruction) -> None:
+        if self.side_by_side and job.prediction is not None:
+            rig_obj = made["rig"]
+            extent = row.x_extent(job.prediction.points, np.array(rig_obj.matrix_world, np.float64),
+                                  self.options.scale or 1.0)
+            if made.align == "floor":
+                self._row.occupy(extent)
+            else:
+                dx = self._row.shift(extent)
+                if dx:
+                    placement.shift_rig(rig_obj, dx)
+        job.prediction = None           # a prediction is large: hold one at a time
+        self.result[i] = made
+
+    def _todo(self) -> list[int]:
+        return [i for i in range(self.index + 1, self.count) if i not in self._unusable]
+
+    # -- blocking ----------------------------------------------------------------------------------
+    def run(self) -> BatchResult:
+        """Every photo, one after another; returns `result`. Raises AddonError when the batch
+        stops (without `skip_unreadable`: on any photo's failure), after taking back all it built."""
+        rollback = Rollback(self.scene or bpy.context.scene)
+        self.state = "running"
+        try:
+            for i in self._todo():
+                job = None
+                try:
+                    job = self.current = self._job(i)
+                    made = job.run()
+                except AddonError as exc:
+                    if self._failed(i, job, str(exc), starting=False):
+                        continue
+                    raise
+                finally:
+                    self.current = None
+                self._done(i, job, made)
+        except BaseException:
+            self.state = "stopped"
+            rollback.undo()
+            raise
+        self.state = "done"
+        return self.result
+
+    # -- non-blocking ------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the first photo and return at once (AddonError when the worker cannot even be
+        started: nothing has been built then)."""
+        self.state = "running"
+        self._advance()
+        if self.state == "stopped":
+            raise AddonError(self.result.stopped)
+
+    def _advance(self) -> None:
+        """Start the next photo that can be started; "done" when none is left."""
+        for i in self._todo():
+            job = None
+            try:
+                job = self._job(i)
+                job.start()
+            except AddonError as exc:
+                if self._failed(i, job, str(exc), starting=True):
+                    continue
+                return
+            self.current = job
+            return
+        self.current = None
+        self.state = "done"
+
+    def poll(self) -> str:
+        """Handle what the worker sent; builds a photo whose prediction is in and starts the
+        next. Returns the state: "running", then "done", "stopped" or "cancelled"."""
+        if self.state != "running" or self.current is None:
+            return self.state
+        job, i = self.current, self.index
+        state = job.poll()
+        if state in ("loading", "predicting"):
+            return self.state
+        self.current = None
+        if state == "ready":
+            try:
+                made = job.finish()
+            except AddonError as exc:
+                if not self._failed(i, job, str(exc), starting=False):
+                    return self.state
+            else:
+                self._done(i, job, made)
+        elif not self._failed(i, job, job.error or f"reconstruction {state}", starting=False):
+            return self.state
+        self._advance()
+        return self.state
+
+    def cancel(self) -> None:
+        """Stop now: the photo in progress is removed (its worker killed), finished ones stay."""
+        job, self.current = self.current, None
+        if job is not None:
+            job.cancel()
+        if self.state in ("new", "running"):
+            self.state = "cancelled"
+            self.result.stopped = "cancelled"
