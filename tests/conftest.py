@@ -64,6 +64,21 @@ def bpy_fresh():
     yield bpy
 
 
+@pytest.fixture
+def addon(bpy_fresh, monkeypatch, tmp_path):
+    """The add-on enabled the way Blender enables it, with its own preferences; weights go to a
+    temporary folder so nothing touches the real user folders."""
+    import addon_utils
+    monkeypatch.setenv("UNIK3D_WEIGHTS_DIR", str(tmp_path / "weights"))
+    monkeypatch.delenv("UNIK3D_PYTHON", raising=False)
+    addon_utils.enable("unik3d_blender", default_set=True, handle_error=None)
+    from unik3d_blender.ui import settings as addon_settings
+    prefs = addon_settings.addon_preferences()
+    assert prefs is not None, "the add-on's preferences are not registered"
+    yield bpy_fresh, prefs
+    addon_utils.disable("unik3d_blender", default_set=True)
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     """Say how many tests skipped, also when none did (pytest's own line is silent about zero)."""
     skipped = len(terminalreporter.stats.get("skipped", []))

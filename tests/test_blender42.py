@@ -138,6 +138,72 @@ def test_registers_and_builds_in_blender_42(run42) -> None:
     assert r["prebuilt_cloud_material"] == ["P42 Points"]
 
 
+_BATCH = r'''
+import json, os, sys, tempfile
+sys.path.insert(0, sys.argv[1])
+from types import SimpleNamespace
+import numpy as np
+import bpy
+
+bpy.ops.wm.read_homefile(use_empty=True)
+import unik3d_blender
+unik3d_blender.register()
+r = {}
+h = bpy.types.UNIK3D_FH_reconstruct_image
+r["handler"] = h in bpy.types.FileHandler.__subclasses__()
+r["extensions"] = h.bl_file_extensions.split(";")
+module, name = h.bl_import_operator.split(".")
+r["operator"] = getattr(getattr(bpy.ops, module), name).idname()
+r["drop"] = {a: h.poll_drop(SimpleNamespace(area=SimpleNamespace(type=a)))
+             for a in ("VIEW_3D", "SEQUENCE_EDITOR", "IMAGE_EDITOR", "OUTLINER", "NODE_EDITOR")}
+props = bpy.ops.unik3d.reconstruct_image.get_rna_type().properties
+r["files"] = props["files"].fixed_type.identifier
+r["directory"] = props["directory"].subtype
+
+# Several photos from given predictions (no worker): side by side along X, and a photo that
+# fails takes back everything the batch built.
+from unik3d_blender.pipeline.batch import BatchJob
+from unik3d_blender.prediction import Prediction
+h_, w_, f = 6, 8, 6.0
+u, v = np.meshgrid(np.arange(w_) + 0.5, np.arange(h_) + 0.5)
+rays = np.stack([(u - w_ / 2) / f, (v - h_ / 2) / f, np.ones_like(u)], -1)
+rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+good = Prediction.from_rays(rays, np.full((h_, w_), 2.0, np.float32))
+empty = Prediction.from_rays(rays, np.full((h_, w_), np.inf, np.float32))
+folder = tempfile.mkdtemp()
+paths = []
+for k in range(3):
+    paths.append(os.path.join(folder, f"p{k}.png"))
+    open(paths[-1], "wb").write(b"not read")
+made = BatchJob(paths, predictions=[good] * 3, outputs=("mesh", "camera")).run()
+r["names"] = [m["collection"].name for m in made]
+r["xs"] = [m["rig"].matrix_world.translation.x for m in made]
+count = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "cameras", "collections", "materials")}
+try:
+    BatchJob(paths, predictions=[good, good, empty], outputs=("mesh", "camera")).run()
+except Exception as exc:
+    r["error"] = str(exc)
+r["after_failure"] = {k: len(getattr(bpy.data, k)) for k in count} == count
+unik3d_blender.unregister()
+r["handler_after"] = hasattr(bpy.types, "UNIK3D_FH_reconstruct_image")
+print("RESULT " + json.dumps(r))
+'''
+
+
+def test_drop_handler_and_batch_in_blender_42(run42) -> None:
+    from unik3d_blender.pipeline.photos import IMAGE_EXTENSIONS
+    r = run42(_BATCH)
+    assert r["handler"] and sorted(r["extensions"]) == sorted(IMAGE_EXTENSIONS)
+    assert r["operator"] == "UNIK3D_OT_reconstruct_image"
+    assert r["drop"] == {"VIEW_3D": True, "SEQUENCE_EDITOR": False, "IMAGE_EDITOR": False, "OUTLINER": False,
+                         "NODE_EDITOR": False}
+    assert r["files"] == "OperatorFileListElement" and r["directory"] == "DIR_PATH"
+    assert r["names"] == ["p0", "p1", "p2"]
+    assert r["xs"][0] == 0.0 and r["xs"][0] < r["xs"][1] < r["xs"][2]
+    assert "no finite 3D points" in r["error"] and r["after_failure"]
+    assert not r["handler_after"]
+
+
 _INSTALL = r'''
 import json, os, sys
 import bpy, addon_utils

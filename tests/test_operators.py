@@ -31,21 +31,6 @@ def _error_lines(exc: BaseException) -> list[str]:
     return [line for line in str(exc).splitlines() if line.strip()]
 
 
-@pytest.fixture
-def addon(bpy_fresh, monkeypatch, tmp_path):
-    """The add-on enabled the way Blender enables it, with its own preferences; weights go to a
-    temporary folder so nothing touches the real user folders."""
-    import addon_utils
-    monkeypatch.setenv("UNIK3D_WEIGHTS_DIR", str(tmp_path / "weights"))
-    monkeypatch.delenv("UNIK3D_PYTHON", raising=False)
-    addon_utils.enable("unik3d_blender", default_set=True, handle_error=None)
-    from unik3d_blender.ui import settings as addon_settings
-    prefs = addon_settings.addon_preferences()
-    assert prefs is not None, "the add-on's preferences are not registered"
-    yield bpy_fresh, prefs
-    addon_utils.disable("unik3d_blender", default_set=True)
-
-
 def _existing_scene(bpy):
     """A file with the user's own work in it: an object and the scene camera."""
     mesh = bpy.data.meshes.new("UserMesh")

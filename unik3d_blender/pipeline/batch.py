@@ -70,12 +70,15 @@ def naming(photo: str, message: str) -> str:
 class BatchJob:
     """Several reconstructions, one after another. Construct (checks everything it can, touches
     nothing), then `run()` or `start()` + `poll()` until it is no longer "running"; the photos'
-    results are in `result` (a `BatchResult`). `predictions` and `keep` give per photo a
-    prediction to build from (no network) and a file to keep the new prediction in."""
+    results are in `result` (a `BatchResult`). Per photo, `predictions` gives one to build from
+    (no network), with `load_replies` the worker's load reply it was made with (so the rig
+    records the weights, precision and demo model as when it was predicted), and `keep` a file
+    to keep a new prediction in; `replies` holds each photo's load reply once made."""
 
     def __init__(self, images: Sequence[Any], *, camera: Any = None, scene: bpy.types.Scene | None = None,
                  progress: Progress | None = None, on_photo: OnPhoto | None = None,
-                 predictions: Sequence[Any] | None = None, keep: Sequence[str | None] | None = None,
+                 predictions: Sequence[Any] | None = None, load_replies: Sequence[dict | None] | None = None,
+                 keep: Sequence[str | None] | None = None,
                  skip_unreadable: bool = False, side_by_side: bool = True,
                  options: ReconstructOptions | None = None, **option_fields: Any) -> None:
         if isinstance(images, (str, os.PathLike, bpy.types.Image)):
@@ -90,6 +93,7 @@ class BatchJob:
         rig.check_supported(opts.exact_rig)
         self.predictions = self._per_photo(predictions, "predictions")
         self.keep = self._per_photo(keep, "keep")
+        self.replies: list[dict | None] = self._per_photo(load_replies, "load_replies")
         # What every photo shares is checked once, here, so that a photo's own failure later
         # can only be about that photo.
         if camera is not None and not isinstance(camera, (bpy.types.Object, bpy.types.Camera)):
@@ -154,8 +158,11 @@ class BatchJob:
                                                                                    keep_prediction=self.keep[i])
         self.index = i
         self.on_photo(i, self.count, photo_label(self.images[i]))
-        return ReconstructJob(self.images[i], camera=self.camera, scene=self.scene, progress=self.progress,
-                              prediction=self.predictions[i], options=opts)
+        job = ReconstructJob(self.images[i], camera=self.camera, scene=self.scene, progress=self.progress,
+                             prediction=self.predictions[i], options=opts)
+        if job.prediction is not None and self.replies[i] is not None:
+            job.load_reply = dict(self.replies[i])
+        return job
 
     def _skip(self, i: int, message: str) -> None:
         self._unusable.add(i)
@@ -194,6 +201,7 @@ class BatchJob:
                 if dx:
                     placement.shift_rig(rig_obj, dx)
         job.prediction = None           # a prediction is large: hold one at a time
+        self.replies[i] = job.load_reply
         self.result[i] = made
 
     def _todo(self) -> list[int]:

@@ -93,7 +93,7 @@ def status(job) -> tuple[str, float]:
 # A prediction holds every pixel's ray and distance (hundreds of MB for a 12 MP photo), so a
 # batch keeps its photos' predictions only up to a budget; the others run the network again.
 CACHE_BUDGET = 2 * 1024 ** 3
-_CACHE: dict[tuple, str] = {}        # cache key → the .npz kept for it
+_CACHE: dict[tuple, tuple[str, dict | None]] = {}   # cache key → (the .npz kept, the load reply)
 _CACHE_DIR: list[str] = []
 _TARGETS = itertools.count()
 
@@ -126,7 +126,7 @@ def cache_target() -> str:
 
 
 def _drop(key: tuple) -> None:
-    path = _CACHE.pop(key, "")
+    path = _CACHE.pop(key, ("", None))[0]
     if path:
         try:
             os.remove(path)
@@ -134,46 +134,50 @@ def _drop(key: tuple) -> None:
             pass
 
 
-def plan_cache(requests: list[dict[str, Any]]) -> tuple[list[str | None], list[str | None]]:
-    """For a run of these requests (one per photo): the kept prediction of each, or None, and
-    where to keep the new prediction of each that has none (None: not worth keeping). What an
-    earlier run with other photos kept is let go."""
+def plan_cache(requests: list[dict[str, Any]]) -> tuple[list[str | None], list[dict | None], list[str | None]]:
+    """For a run of these requests (one per photo): the kept prediction of each, or None, the
+    load reply it was made with, and where to keep the new prediction of each that has none
+    (None: not worth keeping). What an earlier run with other photos kept is let go."""
     keys = [cache_key(k) for k in requests]
     for key in list(_CACHE):
         if key not in keys:
             _drop(key)
     cached = [cached_prediction(k) for k in requests]
+    replies = [_CACHE.get(key, ("", None))[1] if path else None for key, path in zip(keys, cached)]
     keep = [cache_target() if key is not None and path is None else None for key, path in zip(keys, cached)]
-    return cached, keep
+    return cached, replies, keep
 
 
-def remember(kwargs: dict[str, Any], kept: str | None) -> None:
-    """Keep the prediction written to `kept` for requests like `kwargs` (within the budget)."""
+def remember(kwargs: dict[str, Any], kept: str | None, reply: dict | None = None) -> None:
+    """Keep the prediction written to `kept` for requests like `kwargs` (within the budget),
+    with the worker's load reply it was made with."""
     key = cache_key(kwargs)
     if not kept or not os.path.isfile(kept):
         return
-    used = sum(os.path.getsize(p) for k, p in _CACHE.items() if k != key and os.path.isfile(p))
+    used = sum(os.path.getsize(p) for k, (p, _) in _CACHE.items() if k != key and os.path.isfile(p))
     if key is None or used + os.path.getsize(kept) > CACHE_BUDGET:
         os.remove(kept)
         return
     _drop(key)
     dest = os.path.join(os.path.dirname(kept), f"kept_{next(_TARGETS)}.npz")
     os.replace(kept, dest)
-    _CACHE[key] = dest
+    _CACHE[key] = (dest, dict(reply) if reply else None)
 
 
-def remember_all(requests: list[dict[str, Any]], keep: list[str | None], made: list) -> None:
+def remember_all(requests: list[dict[str, Any]], keep: list[str | None], made: list,
+                 replies: list[dict | None] | None = None) -> None:
     """After a run: keep what the photos that were made wrote; remove what the others left."""
-    for kwargs, kept, result in zip(requests, keep, made):
+    replies = replies if replies is not None else [None] * len(requests)
+    for kwargs, kept, result, reply in zip(requests, keep, made, replies):
         if kept and result is not None:
-            remember(kwargs, kept)
+            remember(kwargs, kept, reply)
         elif kept and os.path.isfile(kept):
             os.remove(kept)
 
 
 def cached_prediction(kwargs: dict[str, Any]) -> str | None:
     key = cache_key(kwargs)
-    path = _CACHE.get(key) if key is not None else None
+    path = _CACHE.get(key, ("", None))[0] if key is not None else ""
     return path if path and os.path.isfile(path) else None
 
 

@@ -119,10 +119,11 @@ def _batch(kwargs: dict, images: list | None):
     from ..pipeline.batch import BatchJob
     images = images or [kwargs["image"]]
     requests = [dict(kwargs, image=image) for image in images]
-    cached, keep = jobs.plan_cache(requests)
+    cached, replies, keep = jobs.plan_cache(requests)
     fields = {k: v for k, v in kwargs.items() if k != "image"}
     try:
-        batch = BatchJob(images, predictions=cached, keep=keep, skip_unreadable=True, **fields)
+        batch = BatchJob(images, predictions=cached, load_replies=replies, keep=keep, skip_unreadable=True,
+                         **fields)
     except BaseException:
         jobs.remember_all(requests, keep, [None] * len(requests))
         raise
@@ -206,7 +207,7 @@ class UNIK3D_OT_reconstruct_image(Operator):
         try:
             return batch.run()
         finally:
-            jobs.remember_all(requests, keep, batch.result)
+            jobs.remember_all(requests, keep, batch.result, batch.replies)
 
     # -- modal: the UI -----------------------------------------------------------------------------
     def _start_modal(self, context, kwargs: dict, images: list | None = None):
@@ -216,7 +217,7 @@ class UNIK3D_OT_reconstruct_image(Operator):
         try:
             batch.start()
         except BaseException:
-            jobs.remember_all(requests, keep, batch.result)
+            jobs.remember_all(requests, keep, batch.result, batch.replies)
             raise
         self._job, self._requests, self._kept = batch, requests, keep
         _RUNNING["job"] = batch
@@ -236,7 +237,7 @@ class UNIK3D_OT_reconstruct_image(Operator):
         progress.end(self, context)
         if _RUNNING.get("job") is self._job:
             _RUNNING["job"] = None
-        jobs.remember_all(self._requests, self._kept, self._job.result)
+        jobs.remember_all(self._requests, self._kept, self._job.result, self._job.replies)
 
     def modal(self, context, event):
         batch = self._job
@@ -285,24 +286,24 @@ class UNIK3D_OT_reconstruct_image(Operator):
         for name, message in result.skipped:
             self.report({'WARNING'}, f"UniK3D: skipped {naming(name, message)}")
         kept = ", ".join(f"'{m['collection'].name}'" for m in made)
+        if made:
+            from .show_result import show_result
+            hint = show_result(made, context)
+            for m in made:
+                if m.align_note:
+                    self.report({'INFO'}, f"UniK3D: {m['collection'].name}: {m.align_note}")
+            self.report({'INFO'}, f"UniK3D: built {len(made)} of {len(result)} photos, in collections {kept}"
+                        + (f"; {hint}" if hint else ""))
+            self._report_notes(made[0])
+        # Last, so that the status bar shows how the run ended.
         if result.stopped == "cancelled":
             self.report({'WARNING'}, f"UniK3D: stopped after {len(made)} of {len(result)} photos"
                                      + (f"; kept {kept}" if made else ""))
         elif result.stopped:
             self.report({'ERROR'}, f"UniK3D: stopped after {len(made)} of {len(result)} photos: {result.stopped}")
-        if not made:
-            if not result.stopped:
-                self.report({'ERROR'}, f"UniK3D: none of the {len(result)} photos could be reconstructed")
-            return {'CANCELLED'}
-        from .show_result import show_result
-        hint = show_result(made, context)
-        for m in made:
-            if m.align_note:
-                self.report({'INFO'}, f"UniK3D: {m['collection'].name}: {m.align_note}")
-        self.report({'INFO'}, f"UniK3D: built {len(made)} of {len(result)} photos, in collections {kept}"
-                    + (f"; {hint}" if hint else ""))
-        self._report_notes(made[0])
-        return {'FINISHED'}
+        elif not made:
+            self.report({'ERROR'}, f"UniK3D: none of the {len(result)} photos could be reconstructed")
+        return {'FINISHED'} if made else {'CANCELLED'}
 
     def _report_done(self, created: dict, context) -> None:
         from .show_result import show_result
