@@ -454,3 +454,60 @@ def test_reconstruct_images_keeps_floor_aligned_rigs_on_their_floor(bpy_fresh, t
     made = BatchJob(paths, predictions=preds, align="level", outputs=("mesh",)).run()
     xs = [r["rig"].matrix_world.translation.x for r in made]
     assert xs[0] == 0.0 and xs[0] < xs[1] < xs[2]
+
+
+# -- which photos, and where they go (no Blender needed) --------------------------------------------
+def test_folders_and_patterns_expand_to_photos_in_natural_order(tmp_path) -> None:
+    from unik3d_blender.errors import AddonError
+    from unik3d_blender.pipeline import photos
+    for name in ("IMG_10.jpg", "IMG_2.JPG", "IMG_1.png", "notes.txt", "clip.mp4"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "IMG_3.jpg").write_bytes(b"x")
+    names = lambda paths: [Path(p).name for p in paths]  # noqa: E731
+    assert names(photos.expand([tmp_path])) == ["IMG_1.png", "IMG_2.JPG", "IMG_10.jpg"]
+    assert names(photos.expand([str(tmp_path / "IMG_*")])) == ["IMG_1.png", "IMG_2.JPG", "IMG_10.jpg"]
+    # Files as given, in the order given; a file named twice is taken once; others pass through.
+    marker = object()
+    assert photos.expand([tmp_path / "IMG_10.jpg", tmp_path, marker]) == [
+        str(tmp_path / "IMG_10.jpg"), str(tmp_path / "IMG_1.png"), str(tmp_path / "IMG_2.JPG"), marker]
+    assert names(photos.expand([str(tmp_path / "gone.jpg")])) == ["gone.jpg"]   # checked later, by name
+    with pytest.raises(AddonError, match="no file matches"):
+        photos.expand([str(tmp_path / "*.webp")])
+    with pytest.raises(AddonError, match="no photos in this folder"):
+        photos.expand([_empty_dir(tmp_path)])
+
+
+def _empty_dir(tmp_path: Path) -> Path:
+    folder = tmp_path / "nothing"
+    folder.mkdir()
+    (folder / "readme.txt").write_text("no photos here")
+    return folder
+
+
+def test_names_are_numbered_as_blender_numbers_them() -> None:
+    from unik3d_blender.pipeline.photos import unique_names
+    assert unique_names(["a", "b", "a", "a.001", "a"]) == ["a", "b", "a.001", "a.001.001", "a.002"]
+
+
+def test_the_row_keeps_neighbours_apart() -> None:
+    from unik3d_blender.layout import floor, row
+    level = floor.level_matrix()
+    # Points 1 m either side of the camera, 3 m ahead: world X from -1 to 1 once levelled.
+    pts = np.stack(np.meshgrid(np.linspace(-1, 1, 1001), np.linspace(-0.5, 0.5, 3)), -1)
+    pts = np.concatenate([pts, np.full(pts.shape[:2] + (1,), 3.0)], -1)
+    lo, hi = row.x_extent(pts, level)
+    assert lo == pytest.approx(-0.96, abs=0.02) and hi == pytest.approx(0.96, abs=0.02)
+    assert row.x_extent(pts, level, scale=2.0) == pytest.approx((2 * lo, 2 * hi))
+    far = pts.copy()
+    far[0, 0] = (500.0, 0.0, 3.0)       # one stray point does not widen it
+    assert row.x_extent(far, level) == pytest.approx((lo, hi), abs=0.01)
+    r = row.Row()
+    assert r.shift((lo, hi)) == 0.0                       # the first stays where it is
+    dx = r.shift((lo, hi))
+    assert lo + dx == pytest.approx(hi + row.gap(hi - lo, hi - lo))
+    assert row.gap(0.1, 0.2) == row.MIN_GAP and row.gap(20.0, 10.0) == pytest.approx(2.0)
+    # One that stays on its floor still pushes the next one along.
+    r = row.Row()
+    r.occupy((-5.0, 5.0))
+    assert r.shift((lo, hi)) == pytest.approx(5.0 + row.gap(10.0, hi - lo) - lo)

@@ -109,6 +109,7 @@ class BatchJob:
         self.side_by_side = bool(side_by_side)
         self.result = BatchResult(len(self.images))
         self._unusable: set[int] = set()
+        self._skipped_at: list[int] = []
         for i, image in enumerate(self.images):
             if isinstance(image, (str, os.PathLike)):
                 try:
@@ -165,8 +166,11 @@ class BatchJob:
         return job
 
     def _skip(self, i: int, message: str) -> None:
+        """Leave photo `i` out; `result.skipped` stays in the photos' order."""
         self._unusable.add(i)
-        self.result.skipped.append((photo_label(self.images[i]), message))
+        at = sum(1 for k in self._skipped_at if k < i)
+        self._skipped_at.insert(at, i)
+        self.result.skipped.insert(at, (photo_label(self.images[i]), message))
 
     @staticmethod
     def _own_fault(job: ReconstructJob | None, starting: bool) -> bool:

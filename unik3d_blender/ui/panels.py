@@ -16,7 +16,8 @@ def _draw_running(layout) -> bool:
     text, fraction = status(job)
     box = layout.box()
     box.label(text=f"{text} ({fraction:.0%})", icon='TIME')
-    box.label(text="Press Esc to cancel")
+    box.label(text="Press Esc to stop (finished photos stay)" if getattr(job, "count", 1) > 1
+              else "Press Esc to cancel")
     return True
 
 
