@@ -128,8 +128,11 @@ def counted_loads(monkeypatch):
 
 
 def _use_fixture_model(prefs, fixture_checkpoint) -> None:
+    """The fixture weights in this interpreter's worker, and no prediction kept from before."""
+    from unik3d_blender.ui import job as jobs
     prefs.model_source, prefs.local_weights = 'LOCAL', str(fixture_checkpoint("vits"))
     prefs.python = sys.executable
+    jobs.clear_cache()
 
 
 def _single_runs(bpy, photos) -> dict:
@@ -162,9 +165,7 @@ def _extent_x(coll) -> tuple[float, float]:
 def test_operator_makes_each_photo_as_alone_skips_the_unreadable_and_loads_once(
         addon, fixture_checkpoint, tmp_path, counted_loads, capfd) -> None:
     bpy, prefs = addon
-    from unik3d_blender.ui import job as jobs
     _use_fixture_model(prefs, fixture_checkpoint)
-    jobs.clear_cache()
     folder = tmp_path / "set"
     alpha, beta = _photos(folder)
     bad = _unreadable(folder)
@@ -195,9 +196,7 @@ def test_redo_of_a_batch_rebuilds_from_the_kept_predictions(addon, fixture_check
     """"Adjust Last Operation" runs the operator again: the photos' predictions are kept, so no
     network runs, and each photo comes out as before."""
     bpy, prefs = addon
-    from unik3d_blender.ui import job as jobs
     _use_fixture_model(prefs, fixture_checkpoint)
-    jobs.clear_cache()
     folder = tmp_path / "set"
     photos = _photos(folder)
     files = [{"name": p.name} for p in photos]
@@ -224,10 +223,8 @@ def _tick(op, context, rec):
 def test_modal_batch_says_which_photo_and_escape_keeps_the_finished_one(
         addon, fixture_checkpoint, tmp_path, counted_loads) -> None:
     bpy, prefs = addon
-    from unik3d_blender.ui import job as jobs
     from unik3d_blender.ui import operators
     _use_fixture_model(prefs, fixture_checkpoint)
-    jobs.clear_cache()
     photos = _photos(tmp_path / "set", ("first", "second", "third"))
     op, context, rec = _modal_driver(bpy)
     assert op._start_modal(context, _kwargs(bpy, photos[0]), [str(p) for p in photos]) == {'RUNNING_MODAL'}
@@ -266,9 +263,7 @@ def test_modal_batch_says_which_photo_and_escape_keeps_the_finished_one(
 def test_modal_batch_runs_to_the_end_and_reports_each_skip(addon, fixture_checkpoint, tmp_path,
                                                           counted_loads) -> None:
     bpy, prefs = addon
-    from unik3d_blender.ui import job as jobs
     _use_fixture_model(prefs, fixture_checkpoint)
-    jobs.clear_cache()
     folder = tmp_path / "set"
     alpha, beta = _photos(folder)
     bad = _unreadable(folder)
