@@ -2,10 +2,11 @@
 it, with the same options, and the worker and its model loaded once for all of them.
 
 `BatchJob` runs one `ReconstructJob` after another; the worker registry hands each the worker
-the one before left running, with its weights loaded. Blocking: `run()` (scripts, the command
-line). Non-blocking, for a modal operator: `start()`, then `poll()` from its timer (a photo whose
-prediction is in is built inside `poll()`, on the main thread, and the next one started),
-`cancel()` at any time: the photo in progress is removed, finished ones stay.
+the one before left running, with its weights loaded. Non-blocking, for a modal operator:
+`start()`, then `poll()` from its timer (a photo whose prediction is in is built inside `poll()`,
+on the main thread, once the next photo has gone to the worker, so that the network runs while
+Blender builds), `cancel()` at any time: the photo in progress is removed, finished ones stay.
+Blocking (scripts, the command line): `run()`, the same steps in a loop.
 
 A photo that cannot be used: with `skip_unreadable`, a photo whose own input fails (a missing,
 empty or corrupt file, a prediction with nothing to build) is named in `skipped` and the rest go
@@ -21,6 +22,7 @@ Side by side: each rig that stays level is moved along world X, clear of the one
 from __future__ import annotations
 
 import os
+import time
 from typing import Any, Callable, Sequence
 
 import bpy
@@ -37,6 +39,7 @@ from .job import Progress, ReconstructJob
 from .options import ReconstructOptions
 
 OnPhoto = Callable[[int, int, str], None]   # (index from 0, count, the photo's file name)
+POLL_SECONDS = 0.01                         # how often a blocking run looks for the worker's messages
 
 
 class BatchResult(list):
@@ -191,6 +194,9 @@ class BatchJob:
             return True
         self.result.stopped = message
         self.state = "stopped"
+        if self.current is not None and self.current is not job:   # the next one, already started
+            self.current.cancel()
+            self.current = None
         return False
 
     def _done(self, i: int, job: ReconstructJob, made: Reconstruction) -> None:
@@ -216,31 +222,23 @@ class BatchJob:
         """Every photo, one after another; returns `result`. Raises AddonError when the batch
         stops (without `skip_unreadable`: on any photo's failure), after taking back all it built."""
         rollback = Rollback(self.scene or bpy.context.scene)
-        self.state = "running"
         try:
-            for i in self._todo():
-                job = None
-                try:
-                    job = self.current = self._job(i)
-                    made = job.run()
-                except AddonError as exc:
-                    if self._failed(i, job, str(exc), starting=False):
-                        continue
-                    raise
-                finally:
-                    self.current = None
-                self._done(i, job, made)
+            self.start()
+            while self.poll() == "running":
+                time.sleep(POLL_SECONDS)
+            if self.state == "stopped":
+                raise AddonError(self.result.stopped)
         except BaseException:
-            self.state = "stopped"
+            self.cancel()
             rollback.undo()
             raise
-        self.state = "done"
         return self.result
 
     # -- non-blocking ------------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the first photo and return at once (AddonError when the worker cannot even be
-        started: nothing has been built then)."""
+        """Start the first photo and return at once (AddonError when the batch stops before
+        anything is built: the worker cannot be started, or a photo fails without
+        `skip_unreadable`)."""
         self.state = "running"
         self._advance()
         if self.state == "stopped":
@@ -263,8 +261,9 @@ class BatchJob:
         self.state = "done"
 
     def poll(self) -> str:
-        """Handle what the worker sent; builds a photo whose prediction is in and starts the
-        next. Returns the state: "running", then "done", "stopped" or "cancelled"."""
+        """Handle what the worker sent. A photo whose prediction is in is built here, after the
+        next photo has gone to the worker (which predicts it meanwhile). Returns the state:
+        "running", then "done", "stopped" or "cancelled"."""
         if self.state != "running" or self.current is None:
             return self.state
         job, i = self.current, self.index
@@ -272,17 +271,17 @@ class BatchJob:
         if state in ("loading", "predicting"):
             return self.state
         self.current = None
-        if state == "ready":
-            try:
-                made = job.finish()
-            except AddonError as exc:
-                if not self._failed(i, job, str(exc), starting=False):
-                    return self.state
-            else:
-                self._done(i, job, made)
-        elif not self._failed(i, job, job.error or f"reconstruction {state}", starting=False):
+        if state != "ready":
+            if self._failed(i, job, job.error or f"reconstruction {state}", starting=False):
+                self._advance()
             return self.state
         self._advance()
+        try:
+            made = job.finish()
+        except AddonError as exc:
+            self._failed(i, job, str(exc), starting=False)
+        else:
+            self._done(i, job, made)
         return self.state
 
     def cancel(self) -> None:
