@@ -506,3 +506,20 @@ def test_the_row_keeps_neighbours_apart() -> None:
     r = row.Row()
     r.occupy((-5.0, 5.0))
     assert r.shift((lo, hi)) == pytest.approx(5.0 + row.gap(10.0, hi - lo) - lo)
+
+
+def test_the_scene_keeps_the_first_photos_camera_and_render_size(bpy_fresh, tmp_path) -> None:
+    from unik3d_blender.pipeline.batch import BatchJob
+    from unik3d_blender.prediction import Prediction
+    preds, paths = [], []
+    for k, (w, h) in enumerate(((32, 24), (20, 30), (40, 10))):
+        u_, v_ = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        rays = np.stack([(u_ - w / 2) / 30.0, (v_ - h / 2) / 30.0, np.ones_like(u_)], -1)
+        rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        preds.append(Prediction.from_rays(rays, np.full((h, w), 3.0, np.float32)))
+        paths.append(tmp_path / f"size{k}.png")
+        paths[-1].write_bytes(b"\x89PNG")
+    made = BatchJob(paths, predictions=preds, outputs=("mesh", "camera")).run()
+    scene = bpy_fresh.context.scene
+    assert scene.camera == made[0]["camera"]
+    assert (scene.render.resolution_x, scene.render.resolution_y) == (32, 24)

@@ -17,7 +17,8 @@ When `run()` stops it takes back everything it built, so the file is as it was; 
 that stops keeps its finished photos (the operator's one undo step then holds them).
 
 Side by side: each rig that stays level is moved along world X, clear of the ones before
-(`layout/row.py`); a rig standing on its floor stays where the floor puts it.
+(`layout/row.py`); a rig standing on its floor stays where the floor puts it. The scene's render
+size is the first photo's, as its camera is the one that becomes the scene camera.
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ from ..errors import AddonError
 from ..layout import placement, row
 from ..worker import client as worker_client
 from .build import Reconstruction
-from .cleanup import Rollback
+from .cleanup import RENDER_SETTINGS, Rollback
 from .job import Progress, ReconstructJob
 from .options import ReconstructOptions
 
@@ -125,6 +126,7 @@ class BatchJob:
         self.index = -1             # the photo in progress (or last reached)
         self.current: ReconstructJob | None = None
         self._row = row.Row()
+        self._render_size: dict | None = None
 
     def _per_photo(self, values: Sequence[Any] | None, what: str) -> list:
         if values is None:
@@ -212,7 +214,18 @@ class BatchJob:
                     placement.shift_rig(rig_obj, dx)
         job.prediction = None           # a prediction is large: hold one at a time
         self.replies[i] = job.load_reply
+        self._keep_first_render_size()
         self.result[i] = made
+
+    def _keep_first_render_size(self) -> None:
+        """A build sets the render size to its photo's; in a batch the first photo's stays (its
+        camera is the one that becomes the scene camera when there was none)."""
+        render = (self.scene or bpy.context.scene).render
+        if self._render_size is None:
+            self._render_size = {key: getattr(render, key) for key in RENDER_SETTINGS}
+        else:
+            for key, value in self._render_size.items():
+                setattr(render, key, value)
 
     def _todo(self) -> list[int]:
         return [i for i in range(self.index + 1, self.count) if i not in self._unusable]

@@ -23,7 +23,8 @@ def remove_ids(ids: list) -> None:
 
 # Everything a build can add, by bpy.data collection (the exact rig's shader is a text).
 _BUILT_KINDS = (*_DATA_BY_TYPE.values(), "texts")
-_RENDER_SETTINGS = ("resolution_x", "resolution_y", "resolution_percentage", "pixel_aspect_x", "pixel_aspect_y")
+# What a build sets on the scene's render settings (camera/rig.py: set_render_size).
+RENDER_SETTINGS = ("resolution_x", "resolution_y", "resolution_percentage", "pixel_aspect_x", "pixel_aspect_y")
 
 
 class Rollback:
@@ -35,7 +36,7 @@ class Rollback:
     def __init__(self, scene: bpy.types.Scene) -> None:
         self.scene = scene
         self.before = {kind: {idb.as_pointer() for idb in getattr(bpy.data, kind)} for kind in _BUILT_KINDS}
-        self.render = {key: getattr(scene.render, key) for key in _RENDER_SETTINGS}
+        self.render = {key: getattr(scene.render, key) for key in RENDER_SETTINGS}
         self.camera = scene.camera
 
     def undo(self) -> None:
