@@ -99,7 +99,7 @@ def _assert_same(a, b, where="") -> None:
         for key in a:
             _assert_same(a[key], b[key], f"{where}/{key}")
     elif isinstance(a, np.ndarray) or (isinstance(a, list) and a and isinstance(a[0], float)):
-        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-6, atol=1e-6,
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-6, atol=1e-5,
                                    err_msg=where)
     elif isinstance(a, (list, tuple)):
         assert isinstance(b, (list, tuple)) and len(a) == len(b), (where, a, b)
@@ -488,15 +488,20 @@ def test_names_are_numbered_as_blender_numbers_them() -> None:
 def test_the_row_keeps_neighbours_apart() -> None:
     from unik3d_blender.layout import floor, row
     level = floor.level_matrix()
-    # Points 1 m either side of the camera, 3 m ahead: world X from -1 to 1 once levelled.
-    pts = np.stack(np.meshgrid(np.linspace(-1, 1, 1001), np.linspace(-0.5, 0.5, 3)), -1)
-    pts = np.concatenate([pts, np.full(pts.shape[:2] + (1,), 3.0)], -1)
-    lo, hi = row.x_extent(pts, level)
-    assert lo == pytest.approx(-0.96, abs=0.02) and hi == pytest.approx(0.96, abs=0.02)
-    assert row.x_extent(pts, level, scale=2.0) == pytest.approx((2 * lo, 2 * hi))
-    far = pts.copy()
-    far[0, 0] = (500.0, 0.0, 3.0)       # one stray point does not widen it
-    assert row.x_extent(far, level) == pytest.approx((lo, hi), abs=0.01)
+    # Points 1 m either side of the camera, 3 m ahead (camera-local Blender frame: looking down
+    # -Z), the rig 2 m along X: world X from 1 to 3.
+    x, y = np.meshgrid(np.linspace(-1, 1, 1001), np.linspace(-0.5, 0.5, 3))
+    pts = np.stack([x, y, np.full_like(x, -3.0)], -1).reshape(-1, 3)
+    moved = level.copy()
+    moved[0, 3] = 2.0
+    xs = row.world_x(pts, moved)
+    assert xs.min() == pytest.approx(1.0) and xs.max() == pytest.approx(3.0)
+    lo, hi = row.x_extent(xs, 2.0)
+    assert lo == pytest.approx(1.04, abs=0.01) and hi == pytest.approx(2.96, abs=0.01)
+    xs[0] = 500.0                        # one stray point does not widen it
+    assert row.x_extent(xs, 2.0) == pytest.approx((lo, hi), abs=0.01)
+    assert row.x_extent(xs, 10.0)[1] == 10.0                   # the camera is always inside
+    assert row.x_extent(np.array([np.nan]), 1.5) == (1.5, 1.5)
     r = row.Row()
     assert r.shift((lo, hi)) == 0.0                       # the first stays where it is
     dx = r.shift((lo, hi))

@@ -17,7 +17,8 @@ When `run()` stops it takes back everything it built, so the file is as it was; 
 that stops keeps its finished photos (the operator's one undo step then holds them).
 
 Side by side: each rig that stays level is moved along world X, clear of the ones before
-(`layout/row.py`); a rig standing on its floor stays where the floor puts it. The scene's render
+(`layout/row.py`, measured on what was built); a rig standing on its floor stays where the floor
+puts it. The scene's render
 size is the first photo's, as its camera is the one that becomes the scene camera.
 """
 from __future__ import annotations
@@ -69,6 +70,21 @@ def photo_label(image: Any) -> str:
 def naming(photo: str, message: str) -> str:
     """A photo's error as one line that names the photo (most errors start with its path)."""
     return message if photo in message else f"{photo}: {message}"
+
+
+def _x_extent(made: Reconstruction) -> tuple[float, float]:
+    """The world-X extent of a reconstruction's mesh, points and ray fan as built (row.py)."""
+    rig_obj = made["rig"]
+    xs = [np.zeros(0)]
+    for key in ("mesh", "points", "rays"):
+        obj = made.get(key)
+        positions = getattr(obj, "data", None) and obj.data.attributes.get("position")
+        if positions is None:
+            continue
+        co = np.empty(len(positions.data) * 3, np.float32)
+        positions.data.foreach_get("vector", co)
+        xs.append(row.world_x(co.reshape(-1, 3), np.array(obj.matrix_world, np.float64)))
+    return row.x_extent(np.concatenate(xs), float(rig_obj.matrix_world.translation.x))
 
 
 class BatchJob:
@@ -202,16 +218,14 @@ class BatchJob:
         return False
 
     def _done(self, i: int, job: ReconstructJob, made: Reconstruction) -> None:
-        if self.side_by_side and job.prediction is not None:
-            rig_obj = made["rig"]
-            extent = row.x_extent(job.prediction.points, np.array(rig_obj.matrix_world, np.float64),
-                                  self.options.scale or 1.0)
+        if self.side_by_side:
+            extent = _x_extent(made)
             if made.align == "floor":
                 self._row.occupy(extent)
             else:
                 dx = self._row.shift(extent)
                 if dx:
-                    placement.shift_rig(rig_obj, dx)
+                    placement.shift_rig(made["rig"], dx)
         job.prediction = None           # a prediction is large: hold one at a time
         self.replies[i] = job.load_reply
         self._keep_first_render_size()
