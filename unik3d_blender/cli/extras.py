@@ -19,6 +19,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from .. import validate
 from ..errors import AddonError
+from . import exits
 
 # Writers: (what the run made, the temporary path to write) → a progress line or None.
 Writer = Callable[[Any, str], "str | None"]
@@ -55,8 +56,8 @@ def _needs_message(extra: Extra, group: tuple[str, ...]) -> str:
 
 
 def check_path(path: str, what: str, suffixes: Sequence[str] = (), missing_folder: bool = False) -> str:
-    """An output file's absolute path, refused in one line when it cannot be one: a wrong ending,
-    a folder, a folder that is missing or cannot be written. `missing_folder`: a folder still to
+    """An output file's absolute path, refused in one line when it cannot be one
+    (`validate.check_output_file`: also a folder nothing can really be written to). `missing_folder`: a folder still to
     be made is fine when the nearest one that exists is writable (a farm task's output folder;
     `Staging.make_folders` makes it once every check has passed)."""
     full = os.path.abspath(os.path.expanduser(path))
@@ -67,14 +68,43 @@ def check_path(path: str, what: str, suffixes: Sequence[str] = (), missing_folde
         raise AddonError(f"{full}: the {what} must end in {' or '.join(suffixes)}")
     while not os.path.exists(folder):
         folder = os.path.dirname(folder)
-    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+    if not os.path.isdir(folder):
         raise AddonError(f"{full}: folder {folder} for the {what} cannot be made (not a writable folder)")
+    validate.probe_folder(folder, f"{full}: the folder for the {what}")
     return full
 
 
 def check_folder(path: str, what: str) -> str:
-    """An existing, writable output folder's absolute path."""
+    """An existing output folder that can really be written: its absolute path."""
     return validate.check_output_folder(path, what)
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two paths name one file (through links, `..`, or hard links)."""
+    a, b = os.path.abspath(os.path.expanduser(os.fspath(a))), os.path.abspath(os.path.expanduser(os.fspath(b)))
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_not_inputs(targets: dict[str, str], names: dict[str, str], inputs: dict[str, Any]) -> None:
+    """Refuse, by name, an output that is also an input or another output's path.
+    `targets`: {key: path}; `names`: {key: its option, e.g. "-o"}; `inputs`: {option: path or
+    None} ("the image" for a positional one)."""
+    seen: dict[str, str] = {}
+    for key, path in targets.items():
+        for other, other_path in seen.items():
+            if same_file(path, other_path):
+                raise AddonError(f"{path}: {names.get(other, other)} and {names.get(key, key)} "
+                                 "name the same file")
+        seen[key] = path
+        for label, source in inputs.items():
+            if source and os.path.exists(os.fspath(source)) and same_file(path, source):
+                raise AddonError(f"{path}: {names.get(key, key)} would overwrite the input "
+                                 f"({label}); choose another path")
 
 
 def requested(args: argparse.Namespace, extras: Sequence[Extra]) -> list[Extra]:
@@ -82,26 +112,26 @@ def requested(args: argparse.Namespace, extras: Sequence[Extra]) -> list[Extra]:
 
 
 def check_targets(args: argparse.Namespace, extras: Sequence[Extra], outputs: Iterable[str],
-                  inputs: Iterable[str], main: dict[str, str]) -> dict[str, str]:
+                  inputs: dict[str, Any], main: dict[str, str],
+                  main_names: dict[str, str] | None = None) -> dict[str, str]:
     """{dest: absolute target} for every extra asked for, after every rule: endings, folders, the
     outputs it needs, no output on an input, no two outputs on one path. `main` holds the
-    command's own targets already checked ({"output": OUT.blend})."""
+    command's own targets already checked ({"output": OUT.blend}), `main_names` their options
+    (default "-o" for "output"); `inputs` {option: path or None} the files it reads."""
     outputs = set(outputs)
     targets = dict(main)
+    names = {"output": "-o", **(main_names or {})}
     for extra in requested(args, extras):
         for group in extra.needs:
             if not outputs & set(group):
                 raise AddonError(_needs_message(extra, group))
         value = getattr(args, extra.dest)
+        names[extra.dest] = extra.option
         if extra.kind == "file":
             targets[extra.dest] = check_path(value, extra.what, extra.suffixes)
         elif extra.kind == "folder":
             targets[extra.dest] = check_folder(value, extra.what)
-    if len(set(targets.values())) != len(targets):
-        raise AddonError("two outputs have the same path")
-    for path in inputs:
-        if path and os.path.abspath(path) in targets.values():
-            raise AddonError(f"{os.path.abspath(path)}: an output would overwrite the input")
+    check_not_inputs(targets, names, inputs)
     return targets
 
 
@@ -136,17 +166,20 @@ class Staging:
             self.made.extend(reversed(missing))
 
     def commit(self) -> None:
-        self.made = []
-        for key, tmp in self.tmp.items():
-            target = self.targets[key]
-            if key in self.folders:
-                for name in sorted(os.listdir(tmp)):
-                    os.replace(os.path.join(tmp, name), os.path.join(target, name))
-                os.rmdir(tmp)
-            else:
-                os.replace(tmp, target)
-                _remove(tmp + "1")   # Blender's backup when the temporary .blend was saved twice
-        self.tmp = {}
+        """Every output into place, Ctrl-C held meanwhile (all of them or, before, none)."""
+        with exits.shielded():
+            self.made = []
+            for key, tmp in self.tmp.items():
+                target = self.targets[key]
+                if key in self.folders:
+                    for name in sorted(os.listdir(tmp)):
+                        os.replace(os.path.join(tmp, name), os.path.join(target, name))
+                    os.rmdir(tmp)
+                else:
+                    os.replace(tmp, target)
+                    _remove(tmp + "1")   # Blender's backup when the temporary .blend was saved twice
+            self.tmp = {}
+            exits.mark_written()
 
     def discard(self) -> None:
         for key, tmp in self.tmp.items():

@@ -90,6 +90,7 @@ def build_from_prediction(pred: PixelSource, name: str, outputs: Iterable[str] |
     if not isinstance(name, str) or not name.strip():
         raise AddonError("the reconstruction needs a non-empty name")
     rig.check_supported(opts.exact_rig)
+    opts.check_image_size(pred.height, pred.width)
     mesh_step, points_step = grid_steps(opts, pred.height, pred.width)
     max_stretch = opts.max_stretch or mesh.DEFAULT_MAX_STRETCH
     if image is not None and not isinstance(image, bpy.types.Image):

@@ -15,6 +15,7 @@ import zipfile
 
 import numpy as np
 
+from .. import validate
 from ..errors import AddonError
 from ..prediction import Prediction
 
@@ -31,13 +32,41 @@ def _array(arrays: dict, key: str, path: str, shape: tuple, what: str) -> np.nda
     return value
 
 
+# The largest prediction taken, in pixels: the largest single photos are 150 MP; a file that
+# declares more (a 600-byte .npz can claim 100000×100000) is refused before it is read.
+MAX_PIXELS = 200_000_000
+
+
+def _declared_shapes(path: str) -> dict[str, tuple[int, ...]]:
+    """The shape each array of an .npz says it has, read from the headers alone."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with archive.open(info) as member:
+                major, _ = np.lib.format.read_magic(member)
+                read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                shapes[info.filename[:-4]] = tuple(int(n) for n in read(member)[0])
+    return shapes
+
+
 def load_prediction_file(path: str | os.PathLike) -> Prediction:
     """The `Prediction` in an .npz with at least `rays` and `distance`; AddonError (one line
     naming the key) for a missing file, a missing key, a wrong shape or non-unit rays."""
     path = os.path.abspath(os.path.expanduser(os.fspath(path)))
     if not os.path.isfile(path):
         raise AddonError(f"{path}: prediction file not found")
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            npy = f.read(6) == b"\x93NUMPY"
+        raise AddonError(f"{path}: " + ("a .npy file (one array), not" if npy else "not")
+                         + " a prediction .npz (a zip of arrays with the keys 'rays' and 'distance')")
     try:
+        for key, shape in _declared_shapes(path).items():
+            if int(np.prod(shape, dtype=np.float64)) > 3 * MAX_PIXELS:
+                raise AddonError(f"{path}: key {key!r} declares shape {'×'.join(map(str, shape))}, more than "
+                                 f"a {MAX_PIXELS // 1_000_000}-megapixel prediction holds")
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -63,6 +92,7 @@ def load_prediction_file(path: str | os.PathLike) -> Prediction:
         bad = np.isfinite(distance) & (distance <= 0)
     if bad.any():
         raise AddonError(f"{path}: key 'distance' has {int(bad.sum())} values ≤ 0 (use NaN for no surface)")
+    validate.check_distances(distance, f"{path}: key 'distance'")
     # A surface needs a ray: distances where the lens maps none are dropped.
     distance = np.where(finite, distance, np.nan).astype(np.float32)
     confidence = None
@@ -84,9 +114,9 @@ def load_prediction_file(path: str | os.PathLike) -> Prediction:
 
 def attach_image(pred: Prediction, image_path: str) -> None:
     """Show the photo at `image_path` with a prediction that carries no pixels of its own (the
-    materials and the camera background need them). Its size must be the prediction's."""
-    if pred.image is not None:
-        return
+    materials and the camera background need them). Its size must be the prediction's; with
+    pixels of its own, the prediction must still be of this photo (its size, or the size turned
+    by a quarter: the worker applies EXIF orientation, Blender does not)."""
     import bpy
 
     from ..geometry.materials import image_pixels_u8
@@ -95,9 +125,12 @@ def attach_image(pred: Prediction, image_path: str) -> None:
     except RuntimeError as exc:
         raise AddonError(f"{image_path}: Blender cannot read this image ({str(exc).splitlines()[0]})") from None
     try:
-        if tuple(img.size) != (pred.width, pred.height):
-            raise AddonError(f"{image_path}: the image is {img.size[0]}×{img.size[1]} but the prediction "
+        size = tuple(img.size)
+        own = pred.image is not None and size[::-1] == (pred.width, pred.height)
+        if size != (pred.width, pred.height) and not own:
+            raise AddonError(f"{image_path}: the image is {size[0]}×{size[1]} but the prediction "
                              f"is {pred.width}×{pred.height}")
-        pred.image = image_pixels_u8(img)
+        if pred.image is None:
+            pred.image = image_pixels_u8(img)
     finally:
         bpy.data.images.remove(img)
