@@ -1,6 +1,6 @@
-"""The command lines behind `python -m unik3d_blender`: one photo (`image.py`), a video or the
-chunks of a shot (`video.py`) and the runtime install (`runtime.py`), all ending the same way
-(`exits.py`)."""
+"""The command lines behind `python -m unik3d_blender`: one photo (`image.py`) or several
+(`batch.py`), a video or the chunks of a shot (`video.py`) and the runtime install
+(`runtime.py`), all ending the same way (`exits.py`)."""
 from __future__ import annotations
 
 import sys
@@ -22,5 +22,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     if is_video_call(argv):
         from . import video
         return video.main(argv)
-    from . import image
-    return image.main(argv)
+    from . import batch   # one photo or several
+    return batch.main(argv)

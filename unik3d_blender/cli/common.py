@@ -39,19 +39,21 @@ class Progress:
 
     def __init__(self, quiet: bool) -> None:
         self.quiet = quiet
-        self.last: tuple[str, int] | None = None
+        self.last: dict[str, tuple[str, int]] = {}   # by prefix: the last stage and tenth said
         self.t0 = time.perf_counter()
         self.held: list[str] | None = []
 
-    def __call__(self, stage: str, fraction: float) -> None:
+    def __call__(self, stage: str, fraction: float, prefix: str = "") -> None:
+        """A stage's progress; `prefix` says what it is about ("photo 2/3 b.jpg: "), each
+        prefix counted on its own (several photos are under way at once)."""
         # "network" comes once the worker has decoded the image and checked the camera.
         if self.held is not None and stage in ("network", "write", "build"):
             self.release()
         step = int(fraction * 10)
-        if self.quiet or (stage, step) == self.last:
+        if self.quiet or (stage, step) == self.last.get(prefix):
             return
-        self.last = (stage, step)
-        self.say(f"{stage} {int(round(fraction * 100))}%")
+        self.last[prefix] = (stage, step)
+        self.say(f"{prefix}{stage} {int(round(fraction * 100))}%")
 
     def say(self, text: str) -> None:
         if self.quiet:

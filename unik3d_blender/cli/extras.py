@@ -49,10 +49,14 @@ def add_options(parser: argparse.ArgumentParser, extras: Sequence[Extra]) -> Non
             parser.add_argument(extra.option, default=None, metavar=extra.metavar, help=extra.help)
 
 
-def _needs_message(extra: Extra, group: tuple[str, ...]) -> str:
-    if len(group) == 1:
-        return f"{extra.option} needs the {group[0]} output (add {group[0]} to --outputs)"
-    return f"{extra.option} needs the {' or '.join(group)} output"
+def check_needs(extra: Extra, outputs: set[str]) -> None:
+    """Refuse an extra whose outputs (`needs`) the run does not make."""
+    for group in extra.needs:
+        if outputs & set(group):
+            continue
+        if len(group) == 1:
+            raise AddonError(f"{extra.option} needs the {group[0]} output (add {group[0]} to --outputs)")
+        raise AddonError(f"{extra.option} needs the {' or '.join(group)} output")
 
 
 def check_path(path: str, what: str, suffixes: Sequence[str] = (), missing_folder: bool = False) -> str:
@@ -122,9 +126,7 @@ def check_targets(args: argparse.Namespace, extras: Sequence[Extra], outputs: It
     targets = dict(main)
     names = {"output": "-o", **(main_names or {})}
     for extra in requested(args, extras):
-        for group in extra.needs:
-            if not outputs & set(group):
-                raise AddonError(_needs_message(extra, group))
+        check_needs(extra, outputs)
         value = getattr(args, extra.dest)
         names[extra.dest] = extra.option
         if extra.kind == "file":
@@ -133,6 +135,14 @@ def check_targets(args: argparse.Namespace, extras: Sequence[Extra], outputs: It
             targets[extra.dest] = check_folder(value, extra.what)
     check_not_inputs(targets, names, inputs)
     return targets
+
+
+@dataclass
+class Part:
+    """Some of a `Staging`'s targets under the keys a writer looks them up by (one photo's
+    outputs in a run of several)."""
+    targets: dict[str, str]
+    tmp: dict[str, str]
 
 
 class Staging:
@@ -150,6 +160,10 @@ class Staging:
             else:
                 stem, ext = os.path.splitext(path)
                 self.tmp[key] = f"{path}.part{os.getpid()}{ext}"
+
+    def part(self, keys: dict[str, str]) -> Part:
+        """{key a writer uses: key here} → those targets and temporary names (`write_all`)."""
+        return Part({k: self.targets[v] for k, v in keys.items()}, {k: self.tmp[v] for k, v in keys.items()})
 
     def make_folders(self) -> None:
         """Make the missing folders of file targets (removed again by `discard` if nothing was
@@ -205,7 +219,7 @@ def _remove(path: str) -> None:
             pass
 
 
-def write_all(run: Any, extras: Sequence[Extra], args: argparse.Namespace, staging: Staging,
+def write_all(run: Any, extras: Sequence[Extra], args: argparse.Namespace, staging: Staging | Part,
               say: Callable[[str], None]) -> None:
     """Run the writer of every extra asked for (each gets `run`, what it writes from), in table
     order, into its temporary name; a failure names the final target, not the temporary."""

@@ -30,7 +30,7 @@ from .extras import Extra, Staging, add_options, check_path, check_targets, writ
 
 
 @dataclass
-class _Run:
+class Run:
     """What the extra outputs' writers get: the reconstruction, its scene and photo, and the
     progress line."""
     made: Any
@@ -40,51 +40,51 @@ class _Run:
     up_axis: str | None = None
 
 
-def _write_ply(run: _Run, path: str) -> None:
+def _write_ply(run: Run, path: str) -> None:
     from ..geometry import export
     export.write_ply(path, run.made.get("points") or run.made.get("mesh"))
 
 
-def _write_glb(run: _Run, path: str) -> None:
+def _write_glb(run: Run, path: str) -> None:
     from ..geometry import export
     export.write_glb(path, run.made)
 
 
-def _write_camera_json(run: _Run, path: str) -> str:
+def _write_camera_json(run: Run, path: str) -> str:
     from ..camera.rig import write_camera_json
     return f"camera JSON exported (worst error {write_camera_json(run.made['camera'], path):.3f}°)"
 
 
-def _write_movie_clip(run: _Run, path: str) -> str:
+def _write_movie_clip(run: Run, path: str) -> str:
     from ..camera.movie_clip import clip_for_camera
     return "movie clip: " + clip_for_camera(run.made["camera"], run.image)
 
 
-def _write_export_camera(run: _Run, path: str) -> str:
+def _write_export_camera(run: Run, path: str) -> str:
     from ..camera.export import export_camera
     export_camera(run.made["camera"], path, scene=run.scene, fmt=os.path.splitext(path)[1])
     return "camera exported"
 
 
-def _write_stmaps(run: _Run, folder: str) -> str:
+def _write_stmaps(run: Run, folder: str) -> str:
     from ..camera.stmap_files import write_stmaps
     written = write_stmaps(run.made["camera"], folder)
     return f"ST-maps written: {', '.join(os.path.basename(w) for w in written)}"
 
 
-def _write_scene(run: _Run, path: str) -> str:
+def _write_scene(run: Run, path: str) -> str:
     from ..handoff.scene import export_scene
     notes = export_scene(path, run.made["collection"], scene=run.scene, up_axis=run.up_axis)
     return "scene exported" + "".join(f"; {n}" for n in notes)
 
 
-def _render_preview(run: _Run, path: str) -> None:
+def _render_preview(run: Run, path: str) -> None:
     from ..render import preview
     run.say("rendering preview")
     preview.render_views(path, run.made, scene=run.scene)
 
 
-def _render_turntable(run: _Run, path: str) -> None:
+def _render_turntable(run: Run, path: str) -> None:
     from ..render import turntable
     run.say("rendering turntable")
     turntable.render_turntable(path, run.made, scene=run.scene)
@@ -124,7 +124,10 @@ EXTRAS: tuple[Extra, ...] = (
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="python -m unik3d_blender",
                description="Reconstruct one image with UniK3D into a .blend: camera rig, mesh, point cloud.")
-    p.add_argument("image", help="the photo (any format the worker's Pillow reads, EXIF orientation applied)")
+    p.add_argument("image", nargs="+",
+                   help="the photo (any format the worker's Pillow reads, EXIF orientation applied); "
+                        "several photos, a folder or a quoted glob pattern make one collection per "
+                        "photo (per-photo outputs then name a folder: see cli/batch.py)")
     p.add_argument("-o", "--output", required=True, help="the .blend to write")
     p.add_argument("--weights", default=None, help="weights file/folder or hub id (default: the bundled model)")
     p.add_argument("--camera", default=None, help='known camera as JSON {"name": ..., "params": [...]}')
@@ -165,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _summary(made) -> str:
+def summary(made) -> str:
     parts = []
     if "mesh" in made:
         parts.append(f"mesh {len(made['mesh'].data.vertices):,} vertices")
@@ -189,7 +192,7 @@ def _inputs(args: argparse.Namespace, image: str, options) -> dict[str, str | No
             "--weights": weights, "--python": args.python}
 
 
-def _prediction_checks(args: argparse.Namespace, options) -> Callable[[Any], None]:
+def prediction_checks(args: argparse.Namespace, options) -> Callable[[Any], None]:
     """The refusals that need the prediction (its size, its lens), run on it before the build:
     at once for --from-prediction, else when the network is done."""
     def check(pred) -> None:
@@ -201,19 +204,26 @@ def _prediction_checks(args: argparse.Namespace, options) -> Callable[[Any], Non
     return check
 
 
-def run(args: argparse.Namespace) -> dict[str, str]:
-    from .. import validate
+def make_options(args: argparse.Namespace):
+    """The run's `ReconstructOptions`, checked (one line for a bad value)."""
     from ..pipeline.options import ReconstructOptions
-    # Every cheap check before bpy, the worker or the scene.
-    image = validate.check_image_path(args.image)
-    camera = validate.load_camera_json(args.camera) if args.camera else None
-    options = ReconstructOptions(
+    return ReconstructOptions(
         weights=args.weights, resolution_level=args.resolution_level, outputs=args.outputs,
         python=args.python, device=args.device, precision=args.precision,
         allow_network=args.allow_network, mesh_step=args.mesh_step, points_step=args.points_step,
         max_stretch=args.max_stretch, exact_rig=args.exact_rig, runtime_dir=args.runtime_dir,
         align=args.align, scale=args.scale, passes_half=args.passes_half,
         up_axis=args.up_axis or "Z")
+
+
+def run(args: argparse.Namespace) -> dict[str, str]:
+    """One photo (`args.image`, a path)."""
+    from .. import validate
+    from ..pipeline.options import ReconstructOptions
+    # Every cheap check before bpy, the worker or the scene.
+    image = validate.check_image_path(args.image)
+    camera = validate.load_camera_json(args.camera) if args.camera else None
+    options = make_options(args)
     if args.passes_half and not args.passes:
         raise AddonError("--passes-half needs --passes OUT.exr")
     targets = check_targets(args, EXTRAS, options.outputs, _inputs(args, image, options),
@@ -251,15 +261,15 @@ def run(args: argparse.Namespace) -> dict[str, str]:
                 from_prediction.save(staging.tmp["prediction"])
         made = reconstruct.reconstruct_image(
             image, camera=camera, scene=scene, progress=progress, prediction=from_prediction,
-            check=_prediction_checks(args, options),
+            check=prediction_checks(args, options),
             options=ReconstructOptions.make(options, python=python, ray_map_dir=ray_map_dir,
                                             keep_prediction=staging.tmp.get("prediction")
                                             if from_prediction is None else None,
                                             passes=staging.tmp.get("passes")))
         progress.release()
         progress.say(f"align: {made.align_note or 'level rig'}")
-        progress.say(_summary(made))
-        write_all(_Run(made, scene, image, progress.say, args.up_axis), EXTRAS, args, staging, progress.say)
+        progress.say(summary(made))
+        write_all(Run(made, scene, image, progress.say, args.up_axis), EXTRAS, args, staging, progress.say)
         progress.say("saving")
         save_blend(staging.tmp["output"], targets["output"])
         staging.commit()
@@ -277,12 +287,17 @@ def run(args: argparse.Namespace) -> dict[str, str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The image command (`python -m unik3d_blender` sends videos and the install elsewhere)."""
-    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    return exits.run(lambda: run(args) and None, cleanup=_stop_workers)
+    """The image command for one photo (`python -m unik3d_blender` sends several photos to
+    batch.py, videos and the install elsewhere)."""
+    parser = build_parser()
+    args = parser.parse_intermixed_args(list(sys.argv[1:] if argv is None else argv))
+    if len(args.image) > 1:
+        parser.error("one photo here: several go through python -m unik3d_blender")
+    args.image = args.image[0]
+    return exits.run(lambda: run(args) and None, cleanup=stop_workers)
 
 
-def _stop_workers() -> None:
+def stop_workers() -> None:
     from ..worker import client
     client.shutdown_all()
 

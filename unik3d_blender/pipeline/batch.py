@@ -23,6 +23,7 @@ size is the first photo's, as its camera is the one that becomes the scene camer
 """
 from __future__ import annotations
 
+import functools
 import os
 import time
 from typing import Any, Callable, Sequence
@@ -41,6 +42,8 @@ from .job import Progress, ReconstructJob
 from .options import ReconstructOptions
 
 OnPhoto = Callable[[int, int, str], None]   # (index from 0, count, the photo's file name)
+OnBuilt = Callable[[int, Reconstruction], None]     # (index from 0, what was built)
+PhotoProgress = Callable[[int, str, float], None]   # (the photo's index, stage, fraction)
 POLL_SECONDS = 0.01                         # how often a blocking run looks for the worker's messages
 
 
@@ -92,13 +95,23 @@ class BatchJob:
     nothing), then `run()` or `start()` + `poll()` until it is no longer "running"; the photos'
     results are in `result` (a `BatchResult`). Per photo, `predictions` gives one to build from
     (no network), with `load_replies` the worker's load reply it was made with (so the rig
-    records the weights, precision and demo model as when it was predicted), and `keep` a file
-    to keep a new prediction in; `replies` holds each photo's load reply once made."""
+    records the weights, precision and demo model as when it was predicted), `keep` a file
+    to keep a new prediction in, and `photo_options` option fields of that photo's own (a
+    passes file, say); `replies` holds each photo's load reply once made. `check(prediction)`:
+    the caller's refusals, run on each photo's prediction before it is built (as for
+    `reconstruct_image`). `photo_progress(index, stage, fraction)`, when given, replaces
+    `progress` with a call that says which photo it is about (a photo is built while the next
+    one is predicted). `on_built(index, made)`: called as each photo is built, where a run of
+    its own leaves it (before it is moved along the row), to write files of it; an AddonError
+    from it stops the batch (`run()` then takes back all it built)."""
 
     def __init__(self, images: Sequence[Any], *, camera: Any = None, scene: bpy.types.Scene | None = None,
                  progress: Progress | None = None, on_photo: OnPhoto | None = None,
                  predictions: Sequence[Any] | None = None, load_replies: Sequence[dict | None] | None = None,
                  keep: Sequence[str | None] | None = None,
+                 photo_options: Sequence[dict | None] | None = None,
+                 check: Callable[[Any], None] | None = None, photo_progress: PhotoProgress | None = None,
+                 on_built: OnBuilt | None = None,
                  skip_unreadable: bool = False, side_by_side: bool = True,
                  options: ReconstructOptions | None = None, **option_fields: Any) -> None:
         if isinstance(images, (str, os.PathLike, bpy.types.Image)):
@@ -113,6 +126,10 @@ class BatchJob:
         rig.check_supported(opts.exact_rig)
         self.predictions = self._per_photo(predictions, "predictions")
         self.keep = self._per_photo(keep, "keep")
+        self.photo_options = [dict(o or {}) for o in self._per_photo(photo_options, "photo_options")]
+        for fields, kept in zip(self.photo_options, self.keep):
+            if kept is not None:
+                fields["keep_prediction"] = kept
         self.replies: list[dict | None] = self._per_photo(load_replies, "load_replies")
         # What every photo shares is checked once, here, so that a photo's own failure later
         # can only be about that photo.
@@ -124,6 +141,7 @@ class BatchJob:
             opts = ReconstructOptions.make(opts, python=worker_client.default_python(opts.runtime_dir))
         self.options, self.camera, self.scene = opts, camera, scene
         self.progress = progress or (lambda stage, fraction: None)
+        self.photo_progress, self.check, self.on_built = photo_progress, check, on_built
         self.on_photo = on_photo or (lambda index, count, name: None)
         self.skip_unreadable = bool(skip_unreadable)
         self.side_by_side = bool(side_by_side)
@@ -176,12 +194,13 @@ class BatchJob:
 
     # -- one photo ---------------------------------------------------------------------------------
     def _job(self, i: int) -> ReconstructJob:
-        opts = self.options if self.keep[i] is None else ReconstructOptions.make(self.options,
-                                                                                   keep_prediction=self.keep[i])
+        fields = self.photo_options[i]
+        opts = ReconstructOptions.make(self.options, **fields) if fields else self.options
         self.index = i
         self.on_photo(i, self.count, photo_label(self.images[i]))
-        job = ReconstructJob(self.images[i], camera=self.camera, scene=self.scene, progress=self.progress,
-                             prediction=self.predictions[i], options=opts)
+        progress = self.progress if self.photo_progress is None else functools.partial(self.photo_progress, i)
+        job = ReconstructJob(self.images[i], camera=self.camera, scene=self.scene, progress=progress,
+                             prediction=self.predictions[i], options=opts, check=self.check)
         if job.prediction is not None and self.replies[i] is not None:
             job.load_reply = dict(self.replies[i])
         return job
@@ -210,14 +229,24 @@ class BatchJob:
         if self.skip_unreadable and self._own_fault(job, starting):
             self._skip(i, message)
             return True
-        self.result.stopped = message
-        self.state = "stopped"
-        if self.current is not None and self.current is not job:   # the next one, already started
-            self.current.cancel()
-            self.current = None
+        self._stop(i, message)
         return False
 
+    def _stop(self, i: int, message: str) -> None:
+        """End the batch on photo `i`'s failure (the next photo, already started, is cancelled)."""
+        self.result.stopped = naming(photo_label(self.images[i]), message)
+        self.state = "stopped"
+        if self.current is not None:    # the next one, already started
+            self.current.cancel()
+            self.current = None
+
     def _done(self, i: int, job: ReconstructJob, made: Reconstruction) -> None:
+        if self.on_built is not None:
+            try:
+                self.on_built(i, made)
+            except AddonError as exc:
+                self._stop(i, str(exc))
+                return
         if self.side_by_side:
             extent = _x_extent(made)
             if made.align == "floor":

@@ -24,7 +24,7 @@ from ..geometry.materials import image_pixels_u8
 from ..prediction import Prediction
 from ..worker import client as worker_client
 from ..worker.protocol import check_ok, take_reply
-from . import build, transfer
+from . import build, photos, transfer
 from .options import ReconstructOptions
 from .prebuild import prebuild
 
@@ -34,11 +34,8 @@ Progress = Callable[[str, float], None]
 def image_name(image: Any) -> str:
     """The name a reconstruction of `image` (a path or a datablock) is given."""
     if isinstance(image, bpy.types.Image):
-        base = image.name
-    else:
-        base = os.path.basename(os.fspath(image))
-    stem, ext = os.path.splitext(base)
-    return (stem if ext and stem else base) or "UniK3D"
+        return photos.name_stem(image.name)
+    return photos.photo_stem(image)
 
 
 def _datablock_file(img: bpy.types.Image) -> str | None:

@@ -26,12 +26,30 @@ def is_photo_name(path: str) -> bool:
     return os.path.splitext(path)[1].lower() in IMAGE_EXTENSIONS
 
 
-def expand(items: Iterable[Any]) -> list[Any]:
+def has_pattern(text: str) -> bool:
+    """Whether `text` has glob characters (* ? [)."""
+    return bool(_GLOB_MAGIC.search(text))
+
+
+def name_stem(name: str) -> str:
+    """The name a reconstruction of a photo named `name` (a file's or a datablock's) is given:
+    without its ending."""
+    stem, ext = os.path.splitext(name)
+    return (stem if ext and stem else name) or "UniK3D"
+
+
+def photo_stem(path: str | os.PathLike) -> str:
+    """The name a reconstruction of the photo file `path` is given."""
+    return name_stem(os.path.basename(os.fspath(path)))
+
+
+def expand(items: Iterable[Any], repeats: list[str] | None = None) -> list[Any]:
     """Files, in order: a folder gives its photos (the extensions above, not its subfolders), a
     glob pattern that names no file itself gives the files it matches, anything else is taken as
     one photo (checked later). Both in natural order; a file named twice is taken once. Items
-    that are not paths (image datablocks) pass through as they are. AddonError for a folder
-    without photos or a pattern that matches nothing."""
+    that are not paths (image datablocks) pass through as they are; `repeats`, when given, gets
+    the paths taken once though named again. AddonError for a folder without photos or a pattern
+    that matches nothing."""
     out: list[Any] = []
     seen: set[str] = set()
 
@@ -40,6 +58,8 @@ def expand(items: Iterable[Any]) -> list[Any]:
         if key not in seen:
             seen.add(key)
             out.append(path)
+        elif repeats is not None:
+            repeats.append(path)
 
     for item in items:
         if not isinstance(item, (str, os.PathLike)):
@@ -54,7 +74,7 @@ def expand(items: Iterable[Any]) -> list[Any]:
                                  f"({', '.join(IMAGE_EXTENSIONS)})")
             for path in found:
                 add(path)
-        elif not os.path.exists(text) and _GLOB_MAGIC.search(text):
+        elif not os.path.exists(text) and has_pattern(text):
             found = sorted((p for p in glob.glob(text) if os.path.isfile(p)), key=natural_key)
             if not found:
                 raise AddonError(f"{text}: no file matches this pattern")
