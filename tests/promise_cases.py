@@ -31,14 +31,14 @@ PY = sys.executable
 INTERRUPT_AT = ROOT / "tests" / "interrupt_at.py"
 PROGRESS = ("unik3d [", "unik3d video: frame ", "unik3d video: ")
 PATTERNS = ("output path", "input = output", "late refusal", "leftovers", "ctrl-c", "bounds", "message")
-CLIS = ("image", "prediction", "video", "combine", "model")
+CLIS = ("image", "prediction", "video", "combine", "model", "batch")
 
 
 @dataclass
 class Case:
     name: str
     pattern: str  # one of PATTERNS
-    cli: str  # one of CLIS: what it exercises (prediction: --from-prediction)
+    cli: str  # one of CLIS: what it exercises (prediction: --from-prediction, batch: several photos)
     argv: list[str]  # {d}: the case's folder, {fx}: the shared fixtures
     expect: int = 2
     needle: str = ""  # in the one error line (expect ≠ 0)
@@ -329,7 +329,15 @@ PANO = ["{fx}/pano.png", "--from-prediction", "{fx}/pano.npz"]
 VID = ["{fx}/plate.mkv", "--frames", "1-2", *W]
 COMB = ["--combine", "{d}/cache"]
 MODEL = ["--weights", "{fx}/w.safetensors", "--image", "{fx}/pin.png", "--resolution-level", "0"]
+BATCH = ["{d}/set", *W]   # a folder of two photos (see _set)
 UNWRITABLE = {"proc": "/proc", "sys": "/sys/kernel"}
+
+
+def _set(d: Path, fx: Path) -> None:
+    """The folder of a batch: two photos (the fixtures' pinhole and panorama pictures)."""
+    (d / "set").mkdir()
+    shutil.copyfile(fx / "pin.png", d / "set" / "a.png")
+    shutil.copyfile(fx / "pano.png", d / "set" / "b.png")
 
 
 def cases() -> list[Case]:
@@ -1393,6 +1401,38 @@ def cases() -> list[Case]:
             needle="mesh step 100000 is too large",
         )
     )
+    # 8. Several photos in one run: every pattern, the outputs per photo in a folder.
+    add(Case("batch -o under /proc", "output path", "batch", [*BATCH, "-o", "/proc/r.blend"], setup=_set,
+             needle="/proc/r.blend", quick=True))
+    add(Case("batch --ply a file with two photos", "output path", "batch",
+             [*BATCH, "-o", "{d}/r.blend", "--ply", "{d}/r.ply"], setup=_set, needle="names an existing folder",
+             quick=True))
+    add(Case("batch --ply a folder under /proc", "output path", "batch",
+             [*BATCH, "-o", "{d}/r.blend", "--ply", "/proc"], setup=_set, needle="/proc"))
+    add(Case("batch --preview into the photos' folder", "input = output", "batch",
+             [*BATCH, "-o", "{d}/r.blend", "--preview", "{d}/set"], setup=_set,
+             needle="--preview would overwrite the input (photo 1, a.png)", quick=True))
+    add(Case("batch mesh step larger than the photos", "late refusal", "batch",
+             [*BATCH, "-o", "{d}/r.blend", "--mesh-step", "100000", "--ply", "{d}/plys"],
+             setup=_both(_set, _old("r.blend", "plys/a.ply")), needle="mesh step 100000 is too large",
+             quick=True))
+    add(Case("batch of two leaves its outputs only", "leftovers", "batch",
+             [*BATCH, "--exact-rig", "always", "-o", "{d}/r.blend", "--ply", "{d}/plys", "--prediction", "{d}/plys"],
+             setup=_both(_set, lambda d, fx: (d / "plys").mkdir()), expect=0,
+             made=("r.blend", "plys/a.ply", "plys/b.ply", "plys/a.npz", "plys/b.npz"), quick=True))
+    for stage, when in (("the second photo's network", "stderr:photo 2/2 b.png: network"),
+                        ("save", "op:wm.save_as_mainfile")):
+        add(Case(f"batch Ctrl-C during {stage}", "ctrl-c", "batch",
+                 [*BATCH, "-o", "{d}/r.blend", "--ply", "{d}/plys"],
+                 setup=_both(_set, _old("r.blend", "plys/a.ply")), when=when, expect=130,
+                 needle="interrupted; nothing written", quick=stage != "save"))
+    add(Case("batch --scale 1e308", "bounds", "batch", [*BATCH, "-o", "{d}/r.blend", "--scale", "1e308"],
+             setup=_set, needle="scale", quick=True))
+    add(Case("batch with a broken photo", "message", "batch", [*BATCH, "-o", "{d}/r.blend"],
+             setup=_both(_set, _write("set/c.png", b"\x89PNG\r\n\x1a\n not the rest of one")),
+             needle="c.png: broken PNG image", quick=True))
+    add(Case("batch of an empty folder", "message", "batch", ["{d}/set", *W, "-o", "{d}/r.blend"],
+             setup=lambda d, fx: (d / "set").mkdir(), needle="no photos in this folder"))
     return out
 
 

@@ -528,3 +528,32 @@ def test_the_scene_keeps_the_first_photos_camera_and_render_size(bpy_fresh, tmp_
     scene = bpy_fresh.context.scene
     assert scene.camera == made[0]["camera"]
     assert (scene.render.resolution_x, scene.render.resolution_y) == (32, 24)
+
+
+def test_image_headers_are_checked_without_decoding(tmp_path) -> None:
+    """Each format the worker reads, as Pillow writes it, passes with its size; a file whose
+    first bytes are not what its ending claims, or whose header is cut short, is refused by
+    name; a format not checked here is left to the worker."""
+    from PIL import Image
+
+    from unik3d_blender.errors import AddonError
+    from unik3d_blender.pipeline.image_header import UNKNOWN, check_header
+    pixels = np.random.default_rng(3).integers(0, 255, (37, 53, 3), dtype=np.uint8)
+    for name, kw in (("a.png", {}), ("a.jpg", {"exif": b"Exif\0\0" + b"x" * 30000}),
+                     ("p.jpeg", {"progressive": True}), ("a.bmp", {}), ("a.webp", {}),
+                     ("l.webp", {"lossless": True}), ("a.tga", {}), ("a.gif", {})):
+        Image.fromarray(pixels).save(tmp_path / name, **kw)
+        assert check_header(tmp_path / name) == (53, 37), name
+    Image.fromarray(pixels).save(tmp_path / "a.tif")
+    assert check_header(tmp_path / "a.tif") == UNKNOWN          # the size sits past the header
+    whole = (tmp_path / "a.png").read_bytes()
+    for name, data, needle in (("t.png", b"just text", "not a PNG image"),
+                               ("cut.png", whole[:20], "broken PNG image"),
+                               ("j.jpg", (tmp_path / "a.jpg").read_bytes()[:300], "broken JPEG image"),
+                               ("w.jpg", whole[:20], "broken PNG image"),   # a PNG named .jpg is judged a PNG
+                               ("z.png", whole[:16] + b"\0" * 8 + whole[24:], "the PNG header claims 0×0 pixels")):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(AddonError, match=f"{name}: {needle}"):
+            check_header(tmp_path / name)
+    (tmp_path / "x.ppm").write_bytes(b"P6 2 2 255\n" + b"\0" * 12)
+    assert check_header(tmp_path / "x.ppm") is None

@@ -72,8 +72,10 @@ def test_cheap_refusals(tmp_path, small_photo, case):
     args = [small_photo, "-o", out / "r.blend"]
     if case == "missing":
         args[0] = tmp_path / "nope.jpg"
-    elif case == "directory":
-        args[0] = tmp_path
+    elif case == "directory":   # a folder stands for its photos (a batch): this one has none
+        args[0] = tmp_path / "no_photos"
+        args[0].mkdir()
+        (args[0] / "notes.txt").write_text("no photos here")
     elif case == "empty":
         args[0] = tmp_path / "empty.png"
         args[0].write_bytes(b"")

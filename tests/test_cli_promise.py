@@ -24,13 +24,13 @@ def fixtures(tmp_path_factory, fixture_checkpoint):
 
 def test_every_pattern_is_tried_in_every_command_line_it_applies_to():
     tried = {(c.pattern, c.cli) for c in QUICK}
-    for pattern, clis in {"output path": ("image", "prediction", "video", "combine", "model"),
-                          "input = output": ("prediction", "video", "combine", "model"),
-                          "late refusal": ("image", "prediction", "video", "combine"),
-                          "leftovers": ("prediction", "video", "combine"),
-                          "ctrl-c": ("image", "prediction", "video", "combine", "model"),
-                          "bounds": ("image", "prediction", "video", "combine", "model"),
-                          "message": ("prediction", "video", "combine")}.items():
+    for pattern, clis in {"output path": ("image", "prediction", "video", "combine", "model", "batch"),
+                          "input = output": ("prediction", "video", "combine", "model", "batch"),
+                          "late refusal": ("image", "prediction", "video", "combine", "batch"),
+                          "leftovers": ("prediction", "video", "combine", "batch"),
+                          "ctrl-c": ("image", "prediction", "video", "combine", "model", "batch"),
+                          "bounds": ("image", "prediction", "video", "combine", "model", "batch"),
+                          "message": ("prediction", "video", "combine", "batch")}.items():
         for cli in clis:
             assert (pattern, cli) in tried, (pattern, cli)
 
