@@ -39,7 +39,7 @@ from typing import Any, Iterator, Sequence
 from ..errors import AddonError
 from ..pipeline import photos
 from . import exits, image
-from .common import Progress, save_blend, start_blender
+from .common import Progress
 from .extras import Staging, check_folder, check_needs, check_not_inputs, check_path, requested, write_all
 
 # Rows of image.EXTRAS whose format is chosen by the file's ending: one file, so one photo.
@@ -149,24 +149,11 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     if args.passes_half and not args.passes:
         raise AddonError("--passes-half needs --passes OUT.exr")
     targets, _ = _targets(args, options, paths, names)
-    if "export_scene:0" in targets:
-        from ..handoff.scene import check_target as check_scene
-        check_scene(targets["export_scene:0"], args.up_axis)
-    from_prediction = None
-    if args.from_prediction:
-        from ..pipeline.prediction_file import load_prediction_file
-        from_prediction = load_prediction_file(args.from_prediction)
-        options.check_image_size(from_prediction.height, from_prediction.width)
+    from_prediction = image.late_input_checks(args, options, targets.get("export_scene:0"))
 
-    bpy = start_blender()
-    from ..pipeline import reconstruct
+    bpy = image.start_checked_blender(args, options, targets.get("export_scene:0"))
     from ..pipeline.batch import BatchJob
     from ..worker import client
-    if args.turntable and not bpy.app.build_options.codec_ffmpeg:
-        raise AddonError("--turntable: this Blender was built without FFmpeg, so it cannot write movies")
-    if "export_scene:0" in targets:
-        from ..handoff.scene import check_points
-        check_points(targets["export_scene:0"], "points" in options.outputs)
     scene = bpy.context.scene
     python = options.python or (None if from_prediction is not None else client.default_python(options.runtime_dir))
     staging = Staging(targets, folders={e.dest for e in image.EXTRAS if e.kind == "folder"})
@@ -203,17 +190,11 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         made = batch.run()
         collections = [m["collection"] for m in made]
         progress.say(f"built {count} photos: {', '.join(repr(c.name) for c in collections)}")
-        progress.say("saving")
-        save_blend(staging.tmp["output"], targets["output"])
-        staging.commit()
+        image.save_all(progress, staging, targets)
     finally:
         shutil.rmtree(ray_map_dir, ignore_errors=True)
         staging.discard()
-    for path in targets.values():
-        progress.say(f"wrote {path}")
-    notes = dict.fromkeys(n for one in made for n in (reconstruct.demo_note(one), one.precision_note) if n)
-    for note in notes:
-        sys.stderr.write(f"unik3d: NOTE: {note}\n")
+    image.report(progress, targets, made)
     return targets
 
 

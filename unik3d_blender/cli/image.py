@@ -216,6 +216,32 @@ def make_options(args: argparse.Namespace):
         up_axis=args.up_axis or "Z")
 
 
+def late_input_checks(args: argparse.Namespace, options, scene_target: str | None):
+    """The checks after the targets' and before Blender's: the scene export's target (its
+    format and up axis), the --from-prediction file (returned, loaded, or None)."""
+    if scene_target is not None:
+        from ..handoff.scene import check_target as check_scene
+        check_scene(scene_target, args.up_axis)
+    if not args.from_prediction:
+        return None
+    from ..pipeline.prediction_file import load_prediction_file
+    from_prediction = load_prediction_file(args.from_prediction)
+    options.check_image_size(from_prediction.height, from_prediction.width)
+    return from_prediction
+
+
+def start_checked_blender(args: argparse.Namespace, options, scene_target: str | None):
+    """Blender, and the refusals that need it (a movie without FFmpeg, a scene export of the
+    points where this Blender cannot write them); returns the bpy module."""
+    bpy = start_blender()
+    if args.turntable and not bpy.app.build_options.codec_ffmpeg:
+        raise AddonError("--turntable: this Blender was built without FFmpeg, so it cannot write movies")
+    if scene_target is not None:
+        from ..handoff.scene import check_points
+        check_points(scene_target, "points" in options.outputs)
+    return bpy
+
+
 def run(args: argparse.Namespace) -> dict[str, str]:
     """One photo (`args.image`, a path)."""
     from .. import validate
@@ -228,24 +254,12 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         raise AddonError("--passes-half needs --passes OUT.exr")
     targets = check_targets(args, EXTRAS, options.outputs, _inputs(args, image, options),
                             {"output": check_path(args.output, "output", (".blend",))})
-    if "export_scene" in targets:
-        from ..handoff.scene import check_target as check_scene
-        check_scene(targets["export_scene"], args.up_axis)
-    from_prediction = None
-    if args.from_prediction:
-        from ..pipeline.prediction_file import load_prediction_file
-        from_prediction = load_prediction_file(args.from_prediction)
-        options.check_image_size(from_prediction.height, from_prediction.width)
+    from_prediction = late_input_checks(args, options, targets.get("export_scene"))
     progress = Progress(args.quiet)
 
-    bpy = start_blender()
+    bpy = start_checked_blender(args, options, targets.get("export_scene"))
     from ..pipeline import reconstruct
     from ..worker import client
-    if "turntable" in targets and not bpy.app.build_options.codec_ffmpeg:
-        raise AddonError("--turntable: this Blender was built without FFmpeg, so it cannot write movies")
-    if "export_scene" in targets:
-        from ..handoff.scene import check_points
-        check_points(targets["export_scene"], "points" in options.outputs)
     scene = bpy.context.scene
     python = options.python or (None if from_prediction is not None else client.default_python(options.runtime_dir))
     staging = Staging(targets, folders={e.dest for e in EXTRAS if e.kind == "folder"})
@@ -270,20 +284,30 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         progress.say(f"align: {made.align_note or 'level rig'}")
         progress.say(summary(made))
         write_all(Run(made, scene, image, progress.say, args.up_axis), EXTRAS, args, staging, progress.say)
-        progress.say("saving")
-        save_blend(staging.tmp["output"], targets["output"])
-        staging.commit()
+        save_all(progress, staging, targets)
     finally:
         shutil.rmtree(ray_map_dir, ignore_errors=True)
         staging.discard()
+    report(progress, targets, [made])
+    return targets
+
+
+def save_all(progress: Progress, staging: Staging, targets: dict[str, str]) -> None:
+    """The .blend under its temporary name, then every output renamed into place."""
+    progress.say("saving")
+    save_blend(staging.tmp["output"], targets["output"])
+    staging.commit()
+
+
+def report(progress: Progress, targets: dict[str, str], made: Sequence[Any]) -> None:
+    """The last lines of a run that succeeded: what it wrote, then the notes on what it ran."""
+    from ..pipeline.reconstruct import demo_note
     for path in targets.values():
         progress.say(f"wrote {path}")
     # Notes after success only, so that a refusal stays one line; shown even with --quiet: the
     # result is not what a real checkpoint (or the precision asked for) gives.
-    for note in (reconstruct.demo_note(made), made.precision_note):
-        if note:
-            sys.stderr.write(f"unik3d: NOTE: {note}\n")
-    return targets
+    for note in dict.fromkeys(n for one in made for n in (demo_note(one), one.precision_note) if n):
+        sys.stderr.write(f"unik3d: NOTE: {note}\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
