@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("image", nargs="+",
                    help="the photo (any format the worker's Pillow reads, EXIF orientation applied); "
                         "several photos, a folder or a quoted glob pattern make one collection per "
-                        "photo (per-photo outputs then name a folder: see cli/batch.py)")
+                        "photo (per-photo outputs such as --ply then name an existing folder)")
     p.add_argument("-o", "--output", required=True, help="the .blend to write")
     p.add_argument("--weights", default=None, help="weights file/folder or hub id (default: the bundled model)")
     p.add_argument("--camera", default=None, help='known camera as JSON {"name": ..., "params": [...]}')
