@@ -42,7 +42,8 @@ from .job import Progress, ReconstructJob
 from .options import ReconstructOptions
 
 OnPhoto = Callable[[int, int, str], None]   # (index from 0, count, the photo's file name)
-OnBuilt = Callable[[int, Reconstruction], None]     # (index from 0, what was built)
+OnBuilt = Callable[[int, Any], None]   # (index from 0, its Reconstruction); Any: a module-level
+# alias holding the class itself makes Blender 4.2 crash as it exits
 PhotoProgress = Callable[[int, str, float], None]   # (the photo's index, stage, fraction)
 POLL_SECONDS = 0.01                         # how often a blocking run looks for the worker's messages
 
