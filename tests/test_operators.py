@@ -31,21 +31,6 @@ def _error_lines(exc: BaseException) -> list[str]:
     return [line for line in str(exc).splitlines() if line.strip()]
 
 
-@pytest.fixture
-def addon(bpy_fresh, monkeypatch, tmp_path):
-    """The add-on enabled the way Blender enables it, with its own preferences; weights go to a
-    temporary folder so nothing touches the real user folders."""
-    import addon_utils
-    monkeypatch.setenv("UNIK3D_WEIGHTS_DIR", str(tmp_path / "weights"))
-    monkeypatch.delenv("UNIK3D_PYTHON", raising=False)
-    addon_utils.enable("unik3d_blender", default_set=True, handle_error=None)
-    from unik3d_blender.ui import settings as addon_settings
-    prefs = addon_settings.addon_preferences()
-    assert prefs is not None, "the add-on's preferences are not registered"
-    yield bpy_fresh, prefs
-    addon_utils.disable("unik3d_blender", default_set=True)
-
-
 def _existing_scene(bpy):
     """A file with the user's own work in it: an object and the scene camera."""
     mesh = bpy.data.meshes.new("UserMesh")
@@ -336,6 +321,7 @@ def _modal_driver(bpy):
         # The operator's own methods, on a plain object (a registered operator can't be built here).
         _start_modal, modal, cancel = Op._start_modal, Op.modal, Op.cancel
         _show_progress, _finish_modal, _report_done = Op._show_progress, Op._finish_modal, Op._report_done
+        _report_batch, _report_notes = Op._report_batch, Op._report_notes
 
         def __init__(self) -> None:
             self.reports: list[tuple[str, str]] = []
@@ -403,7 +389,7 @@ def test_escape_cancels_kills_the_worker_and_builds_nothing(addon, fixture_check
     before = _snapshot(bpy)
     op, context, rec = _modal_driver(bpy)
     op._start_modal(context, kwargs)
-    worker = op._job.worker
+    worker = op._job.current.worker
     assert worker is not None and worker.alive()
     assert op.modal(context, _event('ESC')) == {'CANCELLED'}
     assert not worker.alive()
