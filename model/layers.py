@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .attention import attend
+
 
 class LayerScale(nn.Module):
     """Per-channel residual gain (`*.gamma` in the checkpoints)."""
@@ -71,8 +73,7 @@ class AttentionBlock(nn.Module):
         v = kv[:, :, 1].transpose(1, 2)
         if pos is not None:
             q = q + split_heads(pos, self.heads)
-        y = F.scaled_dot_product_attention(q, k, v)
-        return self.out(y.transpose(1, 2).reshape(b, n, d))
+        return self.out(attend(q, k, v))
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
                 pos: torch.Tensor | None = None) -> torch.Tensor:

@@ -4,7 +4,9 @@ the hardware runs it natively).
 fast means: bf16 autocast on CPUs with native bf16 arithmetic (AMX or AVX-512-BF16), fp16 autocast
 on CUDA (what the official `infer` does), fp16 autocast on MPS. Elsewhere bf16 would be emulated
 and slower than fp32, so fast falls back to exact and says so in one line. In every case the SH
-ray field, the camera head and the final geometry stay fp32 (see `fp32_region`).
+ray field, the camera head and the final geometry stay fp32 (see `fp32_region`). On an
+AVX-512-BF16 CPU without AMX, fast attention is also blocked over bf16 matrix multiplies
+(model/attention.py).
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from typing import Callable, ContextManager
 
 import torch
 
+from .attention import blocked_bf16
 from .errors import UniK3DError
 
 PRECISIONS = ("exact", "fast")
@@ -76,19 +79,21 @@ def _mps_fp16_autocast() -> bool:
 @dataclass(frozen=True)
 class Plan:
     """What a predictor runs with: `requested` by the caller, `effective` after the hardware
-    check, the autocast dtype (None for exact) and a one-line `note` when fast fell back."""
+    check, the autocast dtype (None for exact), a one-line `note` when fast fell back, and the
+    attention kernel: "sdpa" (torch's) or "blocked" (model/attention.py, bf16 on the CPU)."""
     requested: str
     effective: str
     dtype: torch.dtype | None
     device_type: str
     note: str = ""
+    attention: str = "sdpa"
 
     def autocast(self) -> ContextManager:
         if self.dtype is None:
             # cuDNN convolutions default to TF32 (10-bit mantissa) for fp32 tensors: exact means
             # IEEE fp32 there too.
             return ieee_fp32() if self.device_type == "cuda" else nullcontext()
-        return torch.autocast(device_type=self.device_type, dtype=self.dtype)
+        return _fast(self.device_type, self.dtype, self.attention == "blocked")
 
 
 def tf32_switches() -> list[tuple[object, str, object]]:
@@ -103,6 +108,12 @@ def tf32_switches() -> list[tuple[object, str, object]]:
         else:
             out.append((legacy, "allow_tf32", False))
     return out
+
+
+@contextmanager
+def _fast(device_type: str, dtype: torch.dtype, blocked: bool):
+    with torch.autocast(device_type=device_type, dtype=dtype), blocked_bf16(blocked):
+        yield
 
 
 @contextmanager
@@ -137,7 +148,15 @@ def plan(device: torch.device, precision: object = DEFAULT,
     if kind == "cpu":
         feature = (cpu_bf16 or native_cpu_bf16)()
         if feature:
-            return Plan("fast", "fast", torch.bfloat16, kind)
+            # Without AMX, torch's flash kernel multiplies its bf16 tiles more slowly than its
+            # fp32 ones (measured on an AVX512-BF16 EPYC), while oneDNN's batched bf16 matmul
+            # reaches the CPU's bf16 GEMM rate: blocked attention (model/attention.py). With AMX
+            # the flash kernel multiplies on the AMX tiles (oneDNN brgemm) and keeps its scores
+            # in cache, whereas the blocked kernel writes every block's scores and probabilities
+            # out and reads them back; it has not been measured on AMX, so AMX keeps the flash
+            # kernel, the fast path it had before.
+            attention = "sdpa" if feature == "AMX-BF16" else "blocked"
+            return Plan("fast", "fast", torch.bfloat16, kind, attention=attention)
         return Plan("fast", "exact", None, kind,
                     "fast precision: this CPU has no native bf16 (AMX or AVX-512-BF16), where bf16 "
                     "would be slower than fp32; running exact (fp32)")
