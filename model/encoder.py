@@ -14,6 +14,7 @@ from .attention import attend
 from .config import Arch
 from .errors import UniK3DError
 from .layers import LayerScale
+from .precision import bf16_autocast, fp32_region
 
 
 class PatchEmbed(nn.Module):
@@ -99,7 +100,15 @@ class Encoder(nn.Module):
         if H % p or W % p:
             raise UniK3DError(f"network input {H}x{W} is not a multiple of the patch size {p}")
         h, w = H // p, W // p
-        tokens = self.patch_embed(x)
+        if bf16_autocast(x):
+            # Under a bf16 autocast the patch embedding stays fp32 (1.3 GFLOP of ViT-S's ~500):
+            # in bf16 the image and these weights lose all but 8 bits of mantissa before anything
+            # else, and on the demo model's held-out images that alone moved the predicted FoV
+            # by up to 2.5 degrees (bench/bench_precision.py).
+            with fp32_region(x):
+                tokens = self.patch_embed(x.float())
+        else:
+            tokens = self.patch_embed(x)
         # (Under CUDA autocast the fp16 patch tokens are promoted to fp32 by this cat, as in the
         # official code; the positional embedding is then added in the tokens' dtype.)
         tokens = torch.cat([self.cls_token.expand(b, -1, -1), tokens], dim=1)

@@ -170,6 +170,12 @@ def fp32_region(x: torch.Tensor) -> ContextManager:
     return nullcontext()
 
 
+def bf16_autocast(x: torch.Tensor) -> bool:
+    """Whether a bf16 autocast is on for x's device (fast mode on a CPU)."""
+    kind = x.device.type
+    return torch.is_autocast_enabled(kind) and torch.get_autocast_dtype(kind) == torch.bfloat16
+
+
 def report(note: str) -> None:
     """A fallback note on stderr (stdout is the worker's protocol stream)."""
     if note:

@@ -200,3 +200,47 @@ def test_fast_runs_bf16_and_stays_close_to_exact(fixture_predictor):
     assert np.median(dist) < 0.02
     # ...and bf16 really changed the numbers (exact vs exact is bit-identical).
     assert angle.mean() > 1e-3 and np.median(dist) > 1e-4
+
+
+# -- fast on trained weights: the demo model's held-out images -------------------------------------
+@pytest.fixture(scope="module")
+def held_out_samples(tmp_path_factory):
+    """Samples 18-25 of the held-out synthetic set (seed 99, as bench/bench_precision.py and the
+    README use; 18 and 21 gave the largest fast-mode errors there), rendered in a separate
+    process (bpy and torch stay out of each other's way)."""
+    pytest.importorskip("bpy")
+    import subprocess
+    import sys
+    from pathlib import Path
+    out = tmp_path_factory.mktemp("held_out")
+    run = subprocess.run([sys.executable, "-m", "synth", "--out", str(out), "--count", "8",
+                          "--start", "18", "--seed", "99", "--size", "160x120"],
+                         cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    from training.dataset import SynthDataset
+    data = SynthDataset(str(out))
+    return [data[k]["image"] for k in range(len(data))]
+
+
+@pytest.mark.parametrize("feature", ["AVX512-BF16", "AMX-BF16"])
+def test_fast_on_the_demo_model_stays_within_the_error_bounds(held_out_samples, feature):
+    # Both CPU kinds' fast paths (blocked bf16 attention without AMX, torch's flash kernel with
+    # it), wherever this runs: a CPU without native bf16 emulates the same rounding.
+    pred = model.load(None)
+    torch.set_num_threads(2)
+    exact = [pred.predict(image) for image in held_out_samples]
+    pred.precision_plan = P.plan(CPU, "fast", cpu_bf16=lambda: feature)
+    assert pred.precision_plan.attention == ("blocked" if feature == "AVX512-BF16" else "sdpa")
+    fast = [pred.predict(image) for image in held_out_samples]
+    angles, rel = [], []
+    for f, e in zip(fast, exact):
+        a, b = f["rays"], e["rays"]
+        cos = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).ravel())
+        rel.append((np.abs(f["distance"] - e["distance"]) / e["distance"]).ravel())
+    angles, rel = np.concatenate(angles), np.concatenate(rel)
+    # The bounds fast mode is held to (README, Benchmarks); measured on these 8 images: ray mean
+    # 0.023 / 0.003 deg, p99 0.11 / 0.03 deg, distance median 0.12 % / 0.10 % (blocked / flash).
+    assert angles.mean() <= 0.1 and np.percentile(angles, 99) <= 0.3, (angles.mean(), np.percentile(angles, 99))
+    assert np.median(rel) <= 0.003, np.median(rel)
+    assert angles.mean() > 1e-4 and np.median(rel) > 1e-5     # bf16 really ran
