@@ -27,6 +27,9 @@ BLOCK_ELEMENTS = 1 << 22
 
 _softmax_out = torch.ops.aten._softmax.out
 
+# How the blocked kernel shows in torch.profiler (bench/bench_model.py adds its time up).
+BLOCKED_LABEL = "unik3d::blocked_attention"
+
 
 @contextmanager
 def blocked_bf16(enabled: bool = True) -> Iterator[None]:
@@ -44,7 +47,8 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     b, h, n, _ = q.shape
     if (_BLOCKED.get() and q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.bfloat16
             and n and k.shape[-2]):
-        return blocked_attention(q, k, v)
+        with torch.profiler.record_function(BLOCKED_LABEL):
+            return blocked_attention(q, k, v)
     return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, h * v.shape[-1])
 
 

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .attention import attend
+from .precision import autocast_off, bf16_autocast
 
 
 class LayerScale(nn.Module):
@@ -109,6 +110,12 @@ class ResidualConvUnit(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.conv1(F.leaky_relu(x, 0.01))                 # x is kept for the residual
         y = self.conv2(F.leaky_relu(y, 0.01, inplace=True))
+        if bf16_autocast(x):
+            # Autocast would widen this to fp32 (gamma is fp32) only for the next convolution to
+            # round it back to bf16, a copy each way of the decoder's largest activations.
+            # torch's bf16 addcmul computes in fp32 and rounds once.
+            with autocast_off(x):
+                return torch.addcmul(x.to(y.dtype), self.gamma.to(y.dtype), y)
         return torch.addcmul(x, self.gamma, y)
 
 

@@ -163,11 +163,16 @@ def plan(device: torch.device, precision: object = DEFAULT,
     return Plan("fast", "exact", None, kind, f"fast precision: not available on {kind}; running exact")
 
 
-def fp32_region(x: torch.Tensor) -> ContextManager:
-    """Autocast off on x's device: the code inside runs in the dtype of its inputs (fp32)."""
+def autocast_off(x: torch.Tensor) -> ContextManager:
+    """Autocast off on x's device: the code inside runs in the dtype of its inputs."""
     if torch.is_autocast_enabled(x.device.type):
         return torch.autocast(device_type=x.device.type, enabled=False)
     return nullcontext()
+
+
+def fp32_region(x: torch.Tensor) -> ContextManager:
+    """Autocast off on x's device, for code whose inputs are fp32: it then runs in fp32."""
+    return autocast_off(x)
 
 
 def bf16_autocast(x: torch.Tensor) -> bool:

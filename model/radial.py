@@ -8,6 +8,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import AttentionLayer, ResUpsampleBil
+from .precision import autocast_off
 
 
 def embed_rays(rays: torch.Tensor, h: int, w: int, dim: int) -> torch.Tensor:
@@ -94,10 +95,25 @@ def _up(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
     return F.interpolate(x, size=(H, W), mode="bilinear", align_corners=True)
 
 
+def _reflect_pad(x: torch.Tensor, pad: tuple[int, int, int, int]) -> torch.Tensor:
+    """F.pad(x, pad, mode="reflect") in x's own dtype. Autocast runs reflection padding in fp32
+    (it is on its fp32 list), which under fast mode turned each bf16 activation into an fp32 copy
+    that the convolution after it rounded back to bf16."""
+    with autocast_off(x):
+        return F.pad(x, pad, mode="reflect")
+
+
+def _reflect_conv(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """`conv` (padding_mode="reflect") as nn.Conv2d computes it, with the padding in x's dtype."""
+    ph, pw = conv.padding
+    return F.conv2d(_reflect_pad(x, (pw, pw, ph, ph)), conv.weight, conv.bias, conv.stride, 0,
+                    conv.dilation, conv.groups)
+
+
 def _head(hi: torch.Tensor, mlp: nn.Module, lr: nn.Conv2d, hr: nn.Sequential, H: int, W: int) -> torch.Tensor:
     """LN + Linear per pixel, 3x3 reflect conv, align_corners=True resize to (H, W), then the
     full-resolution 3x3 reflect conv -> LeakyReLU -> 1x1 conv, in bands of rows."""
-    x = _up(lr(mlp(hi).permute(0, 3, 1, 2)), H, W)
+    x = _up(_reflect_conv(lr, mlp(hi).permute(0, 3, 1, 2)), H, W)
     return _banded_hr(x, hr)
 
 
@@ -112,7 +128,7 @@ def _banded_hr(x: torch.Tensor, hr: nn.Sequential, rows: int = 64) -> torch.Tens
     for r0 in range(0, height, rows):
         r1 = min(height, r0 + rows)
         lo, hi = max(0, r0 - 1), min(height, r1 + 1)
-        band = F.pad(x[:, :, lo:hi], (1, 1, int(r0 == 0), int(r1 == height)), mode="reflect")
+        band = _reflect_pad(x[:, :, lo:hi], (1, 1, int(r0 == 0), int(r1 == height)))
         y = F.leaky_relu(F.conv2d(band, conv3.weight, conv3.bias), 0.01, inplace=True)
         out[:, :, r0:r1] = F.conv2d(y, conv1.weight, conv1.bias)
     return out
