@@ -6,7 +6,7 @@ import math
 import torch
 from torch import nn
 
-from .layers import MLP, AttentionBlock
+from .layers import MLP, AttentionBlock, Linear
 from .sh import sh_basis_deg3
 
 # Tokens per camera level: pinhole/domain, then SH degrees 1, 2, 3.
@@ -19,10 +19,10 @@ class AngularModule(nn.Module):
         self.latents_pos = nn.Parameter(torch.zeros(1, sum(GROUPS), dim))
         self.aggregate1 = AttentionBlock(dim, heads, expansion, layer_scale=True)
         self.aggregate2 = AttentionBlock(dim, heads, expansion, layer_scale=True)
-        self.project_pin = nn.Linear(dim, GROUPS[0] * dim, bias=False)
-        self.project_deg1 = nn.Linear(dim, GROUPS[1] * dim, bias=False)
-        self.project_deg2 = nn.Linear(dim, GROUPS[2] * dim, bias=False)
-        self.project_deg3 = nn.Linear(dim, GROUPS[3] * dim, bias=False)
+        self.project_pin = Linear(dim, GROUPS[0] * dim, bias=False)
+        self.project_deg1 = Linear(dim, GROUPS[1] * dim, bias=False)
+        self.project_deg2 = Linear(dim, GROUPS[2] * dim, bias=False)
+        self.project_deg3 = Linear(dim, GROUPS[3] * dim, bias=False)
         self.out_pinhole = MLP(dim, 1, 1)
         self.out_deg1 = MLP(dim, 1, 3)
         self.out_deg2 = MLP(dim, 1, 3)

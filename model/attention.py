@@ -1,7 +1,7 @@
 """Multi-head attention, softmax(q kᵀ / √d) v, for the encoder and the decoder.
 
 By default this is torch's `scaled_dot_product_attention` (exact mode always uses it). Inside
-`blocked_bf16()` (fast mode on a CPU whose bf16 arithmetic is AVX512-BF16, see
+`kernels.onednn_bf16()` (fast mode on a CPU whose bf16 arithmetic is AVX512-BF16, see
 model/precision.py), bf16 CPU inputs take `blocked_attention` instead: torch's CPU flash kernel
 multiplies its small bf16 tiles much more slowly than oneDNN's batched bf16 matmul does on such a
 CPU (on the 2-core AVX512-BF16 EPYC this was measured on it was slower in bf16 than in fp32),
@@ -12,14 +12,11 @@ max is needed: a block holds whole rows), computed in fp32 by torch's softmax ke
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager
-from contextvars import ContextVar
-from typing import Iterator
 
 import torch
 import torch.nn.functional as F
 
-_BLOCKED = ContextVar("unik3d_blocked_bf16_attention", default=False)
+from .kernels import onednn_bf16_on
 
 # Score elements (heads x queries x keys) per block: 2^22 bf16 values (8 MiB, a quarter of the
 # test CPU's L3), held twice (scores, then probabilities).
@@ -31,21 +28,11 @@ _softmax_out = torch.ops.aten._softmax.out
 BLOCKED_LABEL = "unik3d::blocked_attention"
 
 
-@contextmanager
-def blocked_bf16(enabled: bool = True) -> Iterator[None]:
-    """Inside, bf16 CPU attention runs `blocked_attention` (when `enabled`)."""
-    token = _BLOCKED.set(enabled)
-    try:
-        yield
-    finally:
-        _BLOCKED.reset(token)
-
-
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """softmax(q kᵀ / √d) v for (B, H, N, d) queries and (B, H, M, d) keys and values, with the
     heads merged token-major: (B, N, H·dv), ready for the output projection."""
     b, h, n, _ = q.shape
-    if (_BLOCKED.get() and q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.bfloat16
+    if (onednn_bf16_on() and q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.bfloat16
             and n and k.shape[-2]):
         with torch.profiler.record_function(BLOCKED_LABEL):
             return blocked_attention(q, k, v)

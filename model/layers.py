@@ -8,8 +8,29 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import packed
 from .attention import attend
+from .kernels import onednn_bf16_on
 from .precision import autocast_off, bf16_autocast
+
+
+class Linear(nn.Linear):
+    """nn.Linear (same parameters and state-dict names) that, in fast mode on an AVX512-BF16 CPU
+    (kernels.onednn_bf16), multiplies with prepacked bf16 weights (model/packed.py)."""
+
+    def _packed_path(self, x: torch.Tensor) -> bool:
+        return onednn_bf16_on() and x.device.type == "cpu" and bf16_autocast(x) and packed.available()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self._packed_path(x):
+            return packed.linear(self, x)
+        return super().forward(x)
+
+    def forward_gelu(self, x: torch.Tensor) -> torch.Tensor:
+        """gelu(self(x)), exact (erf) GELU; fused into the matrix multiply on the packed path."""
+        if self._packed_path(x):
+            return packed.linear(self, x, gelu=True)
+        return F.gelu(super().forward(x))
 
 
 class LayerScale(nn.Module):
@@ -29,11 +50,11 @@ class MLP(nn.Module):
     def __init__(self, dim: int, expansion: int = 4, output_dim: int | None = None) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
-        self.proj1 = nn.Linear(dim, dim * expansion)
-        self.proj2 = nn.Linear(dim * expansion, output_dim or dim)
+        self.proj1 = Linear(dim, dim * expansion)
+        self.proj2 = Linear(dim * expansion, output_dim or dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj2(F.gelu(self.proj1(self.norm(x))))
+        return self.proj2(self.proj1.forward_gelu(self.norm(x)))
 
 
 def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
@@ -52,11 +73,11 @@ class AttentionBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.mlp = MLP(dim, expansion)
-        self.kv = nn.Linear(dim, 2 * dim, bias=False)
-        self.q = nn.Linear(dim, dim, bias=False)
+        self.kv = Linear(dim, 2 * dim, bias=False)
+        self.q = Linear(dim, dim, bias=False)
         self.norm_attnx = nn.LayerNorm(dim)
         self.norm_attnctx = nn.LayerNorm(dim)
-        self.out = nn.Linear(dim, dim, bias=False)
+        self.out = Linear(dim, dim, bias=False)
         if layer_scale:
             self.ls1_1 = LayerScale(dim)
             self.ls2 = LayerScale(dim)

@@ -11,6 +11,7 @@ from torch import nn
 from .angular import AngularModule, ray_field
 from .config import Arch
 from .encoder import Encoder
+from .layers import Linear
 from .precision import fp32_region
 from .radial import RadialModule
 
@@ -20,7 +21,7 @@ class ListAdapter(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int, levels: int = 4) -> None:
         super().__init__()
-        self.input_adapters = nn.ModuleList([nn.Linear(in_dim, out_dim) for _ in range(levels)])
+        self.input_adapters = nn.ModuleList([Linear(in_dim, out_dim) for _ in range(levels)])
 
     def forward(self, xs: list[torch.Tensor]) -> list[torch.Tensor]:
         return [adapter(x) for adapter, x in zip(self.input_adapters, xs)]

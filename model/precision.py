@@ -5,8 +5,8 @@ fast means: bf16 autocast on CPUs with native bf16 arithmetic (AMX or AVX-512-BF
 on CUDA (what the official `infer` does), fp16 autocast on MPS. Elsewhere bf16 would be emulated
 and slower than fp32, so fast falls back to exact and says so in one line. In every case the SH
 ray field, the camera head and the final geometry stay fp32 (see `fp32_region`). On an
-AVX-512-BF16 CPU without AMX, fast attention is also blocked over bf16 matrix multiplies
-(model/attention.py).
+AVX-512-BF16 CPU without AMX, fast mode also runs its attention and linear layers on kernels built
+on oneDNN's bf16 matrix multiplies (model/kernels.py).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from typing import Callable, ContextManager
 
 import torch
 
-from .attention import blocked_bf16
+from .kernels import onednn_bf16
 from .errors import UniK3DError
 
 PRECISIONS = ("exact", "fast")
@@ -80,20 +80,21 @@ def _mps_fp16_autocast() -> bool:
 class Plan:
     """What a predictor runs with: `requested` by the caller, `effective` after the hardware
     check, the autocast dtype (None for exact), a one-line `note` when fast fell back, and the
-    attention kernel: "sdpa" (torch's) or "blocked" (model/attention.py, bf16 on the CPU)."""
+    kernels: "torch" (torch's own) or "onednn-bf16" (model/kernels.py: blocked attention and
+    prepacked linear layers, bf16 on the CPU)."""
     requested: str
     effective: str
     dtype: torch.dtype | None
     device_type: str
     note: str = ""
-    attention: str = "sdpa"
+    kernels: str = "torch"
 
     def autocast(self) -> ContextManager:
         if self.dtype is None:
             # cuDNN convolutions default to TF32 (10-bit mantissa) for fp32 tensors: exact means
             # IEEE fp32 there too.
             return ieee_fp32() if self.device_type == "cuda" else nullcontext()
-        return _fast(self.device_type, self.dtype, self.attention == "blocked")
+        return _fast(self.device_type, self.dtype, self.kernels == "onednn-bf16")
 
 
 def tf32_switches() -> list[tuple[object, str, object]]:
@@ -111,8 +112,8 @@ def tf32_switches() -> list[tuple[object, str, object]]:
 
 
 @contextmanager
-def _fast(device_type: str, dtype: torch.dtype, blocked: bool):
-    with torch.autocast(device_type=device_type, dtype=dtype), blocked_bf16(blocked):
+def _fast(device_type: str, dtype: torch.dtype, onednn: bool):
+    with torch.autocast(device_type=device_type, dtype=dtype), onednn_bf16(onednn):
         yield
 
 
@@ -150,13 +151,14 @@ def plan(device: torch.device, precision: object = DEFAULT,
         if feature:
             # Without AMX, torch's flash kernel multiplies its bf16 tiles more slowly than its
             # fp32 ones (measured on an AVX512-BF16 EPYC), while oneDNN's batched bf16 matmul
-            # reaches the CPU's bf16 GEMM rate: blocked attention (model/attention.py). With AMX
-            # the flash kernel multiplies on the AMX tiles (oneDNN brgemm) and keeps its scores
-            # in cache, whereas the blocked kernel writes every block's scores and probabilities
-            # out and reads them back; it has not been measured on AMX, so AMX keeps the flash
-            # kernel, the fast path it had before.
-            attention = "sdpa" if feature == "AMX-BF16" else "blocked"
-            return Plan("fast", "fast", torch.bfloat16, kind, attention=attention)
+            # reaches the CPU's bf16 GEMM rate: blocked attention (model/attention.py), and linear
+            # layers whose weights are packed once (model/packed.py). With AMX the flash kernel
+            # multiplies on the AMX tiles (oneDNN brgemm) and keeps its scores in cache, whereas
+            # the blocked kernel writes every block's scores and probabilities out and reads them
+            # back; neither kernel has been measured on AMX here, so AMX keeps torch's kernels,
+            # the fast path it had before.
+            kernels = "torch" if feature == "AMX-BF16" else "onednn-bf16"
+            return Plan("fast", "fast", torch.bfloat16, kind, kernels=kernels)
         return Plan("fast", "exact", None, kind,
                     "fast precision: this CPU has no native bf16 (AMX or AVX-512-BF16), where bf16 "
                     "would be slower than fp32; running exact (fp32)")

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import AttentionLayer, ResUpsampleBil
+from .layers import AttentionLayer, Linear, ResUpsampleBil
 from .precision import autocast_off
 
 
@@ -40,7 +40,7 @@ class RadialModule(nn.Module):
         self.prompt_camera = nn.ModuleList(
             [AttentionLayer(num_prompt_blocks, dim, heads, expansion, layer_scale=False)
              for _ in range(4)])
-        self.to_latents = nn.Linear(dim, dim)
+        self.to_latents = Linear(dim, dim)
         for i, depth in enumerate(depths):
             cur = min(dim, 2 * dim // 2 ** i)
             nxt = 2 * dim // 2 ** (i + 1)
@@ -48,10 +48,10 @@ class RadialModule(nn.Module):
                 nn.ConvTranspose2d(dim, cur, kernel_size=max(1, 2 * i), stride=max(1, 2 * i)))
             self.ups.append(ResUpsampleBil(cur, nxt, num_layers=depth))
             last = i == len(depths) - 1
-            self.depth_mlp.append(nn.Sequential(nn.LayerNorm(nxt), nn.Linear(nxt, nxt))
+            self.depth_mlp.append(nn.Sequential(nn.LayerNorm(nxt), Linear(nxt, nxt))
                                   if last else nn.Identity())
         out = nxt
-        self.confidence_mlp = nn.Sequential(nn.LayerNorm(out), nn.Linear(out, out))
+        self.confidence_mlp = nn.Sequential(nn.LayerNorm(out), Linear(out, out))
         self.to_depth_lr = nn.Conv2d(out, out // 2, 3, padding=1, padding_mode="reflect")
         self.to_confidence_lr = nn.Conv2d(out, out // 2, 3, padding=1, padding_mode="reflect")
         self.to_depth_hr = _hr_head(out // 2)

@@ -13,6 +13,7 @@ F = torch.nn.functional
 
 from model import attention as A  # noqa: E402
 from model import precision as P  # noqa: E402
+from model.kernels import onednn_bf16  # noqa: E402
 from model.layers import split_heads  # noqa: E402
 
 CPU = torch.device("cpu")
@@ -120,30 +121,30 @@ def test_split_rows_fits_the_budget_and_pads_less_than_a_row_per_block():
     assert blocks > 1   # the encoder's full-size attention does not fit one block
 
 
-def test_attend_is_torch_sdpa_bit_for_bit_unless_blocked_bf16():
+def test_attend_is_torch_sdpa_bit_for_bit_outside_the_onednn_bf16_kernels():
     gen = torch.Generator().manual_seed(5)
     q, k, v = _encoder_qkv(1, 97, 3, 64, gen)
     sdpa = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(1, 97, 192)
     assert torch.equal(A.attend(q, k, v), sdpa)
-    with A.blocked_bf16():   # fp32 inputs (exact mode, the camera head) never take the blocked path
+    with onednn_bf16():   # fp32 inputs (exact mode, the camera head) never take the blocked path
         assert torch.equal(A.attend(q, k, v), sdpa)
     qb, kb, vb = q.bfloat16(), k.bfloat16(), v.bfloat16()
     sdpa_bf16 = F.scaled_dot_product_attention(qb, kb, vb).transpose(1, 2).reshape(1, 97, 192)
     assert torch.equal(A.attend(qb, kb, vb), sdpa_bf16)
-    with A.blocked_bf16():
+    with onednn_bf16():
         assert torch.equal(A.attend(qb, kb, vb), A.blocked_attention(qb, kb, vb))
-        with A.blocked_bf16(False):
+        with onednn_bf16(False):
             assert torch.equal(A.attend(qb, kb, vb), sdpa_bf16)
         assert torch.equal(A.attend(qb, kb, vb), A.blocked_attention(qb, kb, vb))
     assert torch.equal(A.attend(qb, kb, vb), sdpa_bf16)
 
 
 def test_fast_plan_picks_the_kernel_by_cpu_feature(monkeypatch):
-    assert P.plan(CPU, "exact", cpu_bf16=lambda: "AVX512-BF16").attention == "sdpa"
-    assert P.plan(CPU, "fast", cpu_bf16=lambda: "AVX512-BF16").attention == "blocked"
+    assert P.plan(CPU, "exact", cpu_bf16=lambda: "AVX512-BF16").kernels == "torch"
+    assert P.plan(CPU, "fast", cpu_bf16=lambda: "AVX512-BF16").kernels == "onednn-bf16"
     # AMX keeps torch's flash kernel, which multiplies on the AMX tiles there.
-    assert P.plan(CPU, "fast", cpu_bf16=lambda: "AMX-BF16").attention == "sdpa"
-    assert P.plan(torch.device("cuda"), "fast").attention == "sdpa"
+    assert P.plan(CPU, "fast", cpu_bf16=lambda: "AMX-BF16").kernels == "torch"
+    assert P.plan(torch.device("cuda"), "fast").kernels == "torch"
     calls = []
     real = A.blocked_attention
     monkeypatch.setattr(A, "blocked_attention", lambda *a, **kw: calls.append(1) or real(*a, **kw))

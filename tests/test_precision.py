@@ -174,7 +174,7 @@ def test_fast_runs_bf16_and_stays_close_to_exact(fixture_predictor):
     plan = preprocess.make_plan(120, 160, 9, (20_000, 30_000), pred.arch.ratio_bounds, 14)
     rgb = torch.from_numpy(image).permute(2, 0, 1).unsqueeze(0)
     seen: list[torch.dtype] = []
-    hook = pred.net.pixel_encoder.blocks[3].mlp.fc1.register_forward_hook(
+    hook = pred.net.pixel_encoder.blocks[3].mlp.register_forward_hook(
         lambda mod, args, out: seen.append(out.dtype))
     try:
         exact, _ = pred.run(rgb, plan)
@@ -230,7 +230,7 @@ def test_fast_on_the_demo_model_stays_within_the_error_bounds(held_out_samples, 
     torch.set_num_threads(2)
     exact = [pred.predict(image) for image in held_out_samples]
     pred.precision_plan = P.plan(CPU, "fast", cpu_bf16=lambda: feature)
-    assert pred.precision_plan.attention == ("blocked" if feature == "AVX512-BF16" else "sdpa")
+    assert pred.precision_plan.kernels == ("onednn-bf16" if feature == "AVX512-BF16" else "torch")
     fast = [pred.predict(image) for image in held_out_samples]
     angles, rel = [], []
     for f, e in zip(fast, exact):
