@@ -1,33 +1,51 @@
-"""Speed / memory benchmark: ViT-S, 640x480 input, resolution level 9, 2 torch threads, CPU.
+"""Speed benchmark: ViT-S, 640x480 input, resolution level 9, 2 torch threads, CPU, exact and fast.
 
-For each precision asked for (default: exact, then fast), a fresh process loads the weights,
-runs one warm-up `Predictor.predict` and then `--repeats` timed ones, and reports the median wall
-and CPU seconds (`time.process_time`, all threads), every run, the peak RSS of that process and
-the machine's load average while it ran. The fixture weights are written by another process, so
-their generation never counts. Only figures measured here and now are printed: wall times from
-another machine, or from a busy one, do not compare (the load average says how busy this one was).
+Everything runs in ONE process, so that the two precisions share the machine's state: the model
+is loaded once, each precision gets one warm-up predict (its first-call cost: oneDNN builds its
+bf16 kernels there), then `--pairs` exact/fast pairs are timed back to back (the order swapped
+every other pair) and the medians and the median of the per-pair ratios are printed. Other
+processes sharing the cores inflate single timings by a lot; interleaved pairs see the same load.
 
-    python bench/bench_model.py [--repeats 5] [--weights model.safetensors] [--precision exact,fast]
+After the timed pairs, one profiled predict per precision says where the time goes: attention,
+linear layers (and the decoder's patch deconvolutions, which are matrix multiplies) and
+convolutions, each against the work it does (GFLOP counted once, on the exact run: the same
+arithmetic in both precisions) and against what a plain 2048x2048 matrix multiply reaches on this
+CPU in fp32 and in bf16, measured in this process before and after the pairs. The fixture weights
+are written by another process, so their generation never counts. Only figures measured here and
+now are printed, with the date, the CPU's flags and the load average while it ran.
+
+    python bench/bench_model.py [--pairs 7] [--weights model.safetensors] [--threads 2]
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
-import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from fixture import fixture_weights  # noqa: E402  (bench/fixture.py, beside this script)
 
+FLAGS = ("avx2", "avx512f", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16")
 
-def work_gflop(pred, image) -> dict:
+# What each kind of work is called in torch's FLOP counter and in its profiler. A kind's time is
+# that of its outermost events (a linear layer's own casts and bias copies count as its time).
+FLOP_OPS = {"attention": ("_scaled_dot_product_flash_attention_for_cpu",),
+            "linear": ("addmm", "mm"),
+            "convolution": ("convolution",)}
+PROFILE_OPS = {"attention": ("aten::scaled_dot_product_attention", "unik3d::blocked_attention"),
+               "linear": ("aten::linear", "aten::addmm", "aten::mm", "mkldnn::_linear_pointwise"),
+               "convolution": ("aten::conv2d", "aten::convolution")}
+
+
+def work_gflop(pred, image) -> dict[str, float]:
     """GFLOP of one predict by kind (torch's FLOP counter, with a formula for the CPU flash
     attention kernel, which it does not count: 2·b·h·n_q·n_k·(d_qk + d_v))."""
     import torch
@@ -42,112 +60,173 @@ def work_gflop(pred, image) -> dict:
         pass
     with FlopCounterMode(display=False) as counter:
         pred.predict(image, resolution_level=9)
-    counts = {str(k).split(".")[-1]: v / 1e9 for k, v in counter.get_flop_counts()["Global"].items()}
+    counts = Counter()
+    for name, flops in counter.get_flop_counts()["Global"].items():
+        name = str(name).split(".")[-2 if str(name).count(".") > 1 else -1]
+        kind = next((k for k, ops in FLOP_OPS.items() if name in ops), "other")
+        counts[kind] += flops / 1e9
     return {"total": sum(counts.values()), **counts}
 
 
-def gemm_gflops(repeats: int = 7, n: int = 2048) -> float:
-    """This CPU's fp32 matrix-multiply rate at the current thread count (median of `repeats`)."""
-    import numpy as np
+def profile_seconds(pred, image) -> dict[str, float]:
+    """CPU seconds of one predict by kind, from torch.profiler (outermost events of each kind),
+    and for the blocked attention kernel its matrix multiplies and softmax."""
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        pred.predict(image, resolution_level=9)
+        wall = time.perf_counter() - t0
+    out = Counter({"profiled wall": wall})
+    names = {name: kind for kind, ops in PROFILE_OPS.items() for name in ops}
+    for ev in prof.events():
+        kind = names.get(ev.name)
+        parent, inside = ev.cpu_parent, None
+        while parent is not None:
+            inside = names.get(parent.name) or inside
+            parent = parent.cpu_parent
+        if kind and inside is None:
+            out[kind] += ev.cpu_time_total / 1e6
+        if inside == "attention" and ev.name in ("aten::baddbmm", "aten::bmm"):
+            out["attention matmuls"] += ev.cpu_time_total / 1e6
+        if inside == "attention" and ev.name == "aten::_softmax":
+            out["attention softmax"] += ev.cpu_time_total / 1e6
+    return dict(out)
+
+
+def gemm_gflops(dtype_name: str, n: int = 2048, repeats: int = 5) -> float:
+    """This CPU's n x n matrix-multiply rate in `dtype_name` at the current thread count (best
+    of `repeats`: the rate the hardware reaches, other processes permitting)."""
     import torch
-    a, b = torch.randn(n, n), torch.randn(n, n)
+    dtype = getattr(torch, dtype_name)
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
     torch.mm(a, b)
-    times = []
+    best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         torch.mm(a, b)
-        times.append(time.perf_counter() - t0)
-    return 2 * n ** 3 / float(np.median(times)) / 1e9
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 / best / 1e9
 
 
-def measure(weights: str, repeats: int, threads: int, precision: str) -> dict:
+def cpu_description() -> tuple[str, str]:
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    have = [f for f in FLAGS if f in flags] if flags else ["(no /proc/cpuinfo)"]
+    lacks = [f for f in FLAGS if f not in flags] if flags else []
+    return f"{name}, {os.cpu_count()} CPUs", "flags " + " ".join(have) + (
+        f"; no {' '.join(lacks)}" if lacks else "")
+
+
+def run(weights: str, pairs: int, threads: int) -> int:
     import numpy as np
     import torch
     torch.set_num_threads(threads)
-    sys.path.insert(0, str(ROOT))
     import model
+    from model import precision
+
+    cpu, flags = cpu_description()
+    print(f"machine: {cpu}; {flags}; native bf16: {precision.native_cpu_bf16() or 'none'}")
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; torch {torch.__version__}, "
+          f"{threads} threads, OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', '(unset)')}")
+    load = [os.getloadavg()[0]]
+    rates = {"float32": [gemm_gflops("float32")], "bfloat16": [gemm_gflops("bfloat16")]}
+
     t0 = time.perf_counter()
-    pred = model.load(weights, device="cpu", precision=precision)
+    pred = model.load(weights, device="cpu")
     load_s = time.perf_counter() - t0
+    plans = {"exact": precision.plan(pred.device, "exact"), "fast": precision.plan(pred.device, "fast")}
+    if plans["fast"].note:
+        print(f"note: {plans['fast'].note}")
     image = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
-    t0 = time.perf_counter()
-    pred.predict(image, resolution_level=9)                      # warm-up
-    warm_s = time.perf_counter() - t0
-    times, cpu, load = [], [], [os.getloadavg()[0]]
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
+
+    first, rss = {}, {}
+    for name, plan in plans.items():
+        pred.precision_plan = plan
+        t0 = time.perf_counter()
         out = pred.predict(image, resolution_level=9)
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+        first[name] = time.perf_counter() - t0
+        rss[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+    net = "x".join(str(int(v)) for v in out["net_hw"])
+
+    times: dict[str, list[float]] = {"exact": [], "fast": []}
+    for i in range(pairs):
+        for name in (("exact", "fast") if i % 2 == 0 else ("fast", "exact")):
+            pred.precision_plan = plans[name]
+            t0 = time.perf_counter()
+            pred.predict(image, resolution_level=9)
+            times[name].append(time.perf_counter() - t0)
         load.append(os.getloadavg()[0])
-    rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    # After the timed runs (the counter slows a run down): the work, and what GEMM reaches here.
-    gemm = gemm_gflops()
-    work = work_gflop(pred, image) if precision == "exact" else None
-    return {"median_s": float(np.median(times)), "times_s": times, "load_s": load_s, "warm_s": warm_s,
-            "median_cpu_s": float(np.median(cpu)), "cpu_s": cpu, "loadavg": load,
-            "peak_rss_gb": rss_kb * 1024 / 1e9, "net_hw": [int(v) for v in out["net_hw"]],
-            "threads": threads, "precision": pred.precision, "note": pred.precision_plan.note,
-            "work_gflop": work, "gemm_gflops": gemm}
+    rates["float32"].append(gemm_gflops("float32"))
+    rates["bfloat16"].append(gemm_gflops("bfloat16"))
 
+    pred.precision_plan = plans["exact"]
+    work = work_gflop(pred, image)
+    spent = {}
+    for name, plan in plans.items():
+        pred.precision_plan = plan
+        spent[name] = profile_seconds(pred, image)
+    load.append(os.getloadavg()[0])
+    fp32, bf16 = max(rates["float32"]), max(rates["bfloat16"])
 
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} CPUs"
+    ratio = np.array(times["fast"]) / np.array(times["exact"])
+    print(f"\nViT-S 640x480, level 9 (net {net}); model load {load_s:.2f} s; load average "
+          f"{min(load):.1f}-{max(load):.1f} on {os.cpu_count()} CPUs (above ~0.3 other work shared the cores)")
+    print(f"GEMM 2048x2048 here: fp32 {fp32:.0f} GFLOP/s, bf16 {bf16:.0f} GFLOP/s ({bf16 / fp32:.1f}x; "
+          f"best of 5, before and after the pairs: fp32 {', '.join(f'{r:.0f}' for r in rates['float32'])}, "
+          f"bf16 {', '.join(f'{r:.0f}' for r in rates['bfloat16'])})")
+    print(f"fast runs as {plans['fast'].effective}, kernels '{plans['fast'].kernels}'")
+    for name in plans:
+        runs = ", ".join(f"{t:.2f}" for t in times[name])
+        print(f"\n{name}: wall median {np.median(times[name]):.3f} s, best {min(times[name]):.3f} s "
+              f"({len(times[name])} runs: {runs})")
+        print(f"  first predict {first[name]:.2f} s (after the model load; "
+              + ("includes building oneDNN's bf16 kernels" if name == "fast" else "the warm-up")
+              + f"); peak RSS so far {rss[name]:.2f} GB")
+        s = spent[name]
+        print(f"  profile of one predict ({s['profiled wall']:.2f} s wall, with the profiler on):")
+        for kind in ("attention", "linear", "convolution"):
+            sec, gf = s.get(kind, 0.0), work.get(kind, 0.0)
+            rate = gf / sec if sec else float("nan")
+            print(f"    {kind:12s} {sec:6.2f} s for {gf:5.0f} GFLOP: {rate:4.0f} GFLOP/s = "
+                  f"{100 * rate / fp32:3.0f} % of fp32 GEMM, {100 * rate / bf16:3.0f} % of bf16 GEMM")
+            if kind == "attention" and s.get("attention matmuls"):
+                print(f"      of which matrix multiplies {s['attention matmuls']:.2f} s "
+                      f"({100 * gf / s['attention matmuls'] / bf16:.0f} % of bf16 GEMM), "
+                      f"softmax {s.get('attention softmax', 0.0):.2f} s")
+        rest = s["profiled wall"] - sum(s.get(k, 0.0) for k in ("attention", "linear", "convolution"))
+        print(f"    everything else {rest:.2f} s")
+    print(f"\nfast / exact: {np.median(ratio):.3f} (median of {pairs} pairs; range "
+          f"{ratio.min():.2f}-{ratio.max():.2f}); medians {np.median(times['fast']):.3f} / "
+          f"{np.median(times['exact']):.3f} s = {np.median(times['fast']) / np.median(times['exact']):.3f}")
+    print(f"work {work['total']:.0f} GFLOP a predict ("
+          + ", ".join(f"{k} {v:.0f}" for k, v in sorted(work.items(), key=lambda kv: -kv[1])
+                      if k != "total" and v >= 0.5) + ")")
+    return 0
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", help="ViT-S checkpoint (default: the fixture weights, tests/fixture_weights.py)")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--pairs", type=int, default=7, help="timed exact/fast pairs (default 7)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", default="exact,fast", help="comma list of exact, fast")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.child:
-        print(json.dumps(measure(args.weights, args.repeats, args.threads, args.precision)))
-        return 0
-    wanted = [p.strip() for p in args.precision.split(",") if p.strip()]
-    if not wanted or any(p not in ("exact", "fast") for p in wanted):
-        print(f"error: --precision {args.precision!r}: expected a comma list of exact, fast", file=sys.stderr)
+    if args.pairs < 1 or args.threads < 1:
+        print("error: --pairs and --threads must be at least 1", file=sys.stderr)
         return 2
-    print(f"machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+    # The worker's own default (model/threads.py), unless the caller set one; it must be set
+    # before torch loads.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights or str(fixture_weights(Path(tmp) / "model.safetensors"))
-        for precision in wanted:
-            # The worker's own default (model/threads.py), unless the caller set one.
-            env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
-            res = subprocess.run([sys.executable, __file__, "--child", "--weights", weights,
-                                  "--repeats", str(args.repeats), "--threads", str(args.threads),
-                                  "--precision", precision], check=True, capture_output=True, text=True,
-                                 env=env)
-            r = json.loads(res.stdout.strip().splitlines()[-1])
-            runs = ", ".join(f"{t:.2f}" for t in r["times_s"])
-            print(f"\n{precision}: ViT-S 640x480 level 9 (net {r['net_hw'][0]}x{r['net_hw'][1]}), "
-                  f"{r['threads']} threads, OMP_WAIT_POLICY {env['OMP_WAIT_POLICY']}, runs as {r['precision']}"
-                  + (f"\n  {r['note']}" if r["note"] else ""))
-            print(f"  wall  median {r['median_s']:.3f} s, best {min(r['times_s']):.3f} s (runs: {runs})")
-            print(f"  CPU   median {r['median_cpu_s']:.2f} s per run (all threads; "
-                  f"runs: {', '.join(f'{t:.2f}' for t in r['cpu_s'])})")
-            print(f"  peak RSS {r['peak_rss_gb']:.3f} GB (goal <= 1.0 GB); model load {r['load_s']:.2f} s, "
-                  f"warm-up run {r['warm_s']:.2f} s")
-            print(f"  load average {min(r['loadavg']):.1f}-{max(r['loadavg']):.1f} on {os.cpu_count()} CPUs "
-                  "(above ~0.3 other work shared the cores: the wall times are then upper bounds)")
-            if r["work_gflop"]:
-                w = r["work_gflop"]
-                kinds = ", ".join(f"{k} {v:.0f}" for k, v in sorted(w.items(), key=lambda kv: -kv[1])
-                                  if k != "total" and v >= 1)
-                rate = w["total"] / r["median_s"]
-                print(f"  work {w['total']:.0f} GFLOP a run ({kinds}): {rate:.0f} GFLOP/s at the median run;"
-                      f" fp32 GEMM (2048², {r['threads']} threads) reaches {r['gemm_gflops']:.0f} GFLOP/s here,"
-                      f" so this work takes at least {w['total'] / r['gemm_gflops']:.2f} s at that rate"
-                      f" ({100 * rate / r['gemm_gflops']:.0f} % of it reached)")
-    return 0
+        return run(weights, args.pairs, args.threads)
 
 
 if __name__ == "__main__":

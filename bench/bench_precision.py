@@ -13,6 +13,7 @@ fp32 accumulation order differs), so the error figures carry over; its time does
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import sys
@@ -38,6 +39,9 @@ def main() -> int:
     ap.add_argument("--resolution-level", type=int, default=9)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--kernels", choices=("auto", "torch", "onednn-bf16"), default="auto",
+                    help="fast mode's CPU kernels: what this CPU would pick (auto), torch's own (the "
+                         "AMX path) or the oneDNN bf16 ones (the AVX512-BF16 path); see model/precision.py")
     args = ap.parse_args()
 
     import torch
@@ -51,6 +55,8 @@ def main() -> int:
     pred = model.load(args.weights)
     exact_plan = precision.plan(pred.device, "exact")
     fast_plan = precision.plan(pred.device, "fast", cpu_bf16=lambda: feature or "emulated")
+    if args.kernels != "auto":
+        fast_plan = dataclasses.replace(fast_plan, kernels=args.kernels)
     dataset = SynthDataset(args.data)
     count = min(args.limit or len(dataset), len(dataset))
     samples = [dataset[k] for k in range(count)]
@@ -91,7 +97,7 @@ def main() -> int:
           f"level {args.resolution_level} (first net size {net[0]}x{net[1]}), {args.threads} threads")
     print(f"machine: {cpu}, {os.cpu_count()} CPUs; native bf16: {feature or 'none'}"
           + ("" if feature else " (fast run through emulated bf16: same rounding, slower)")
-          + f"; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
+          + f"; fast kernels: {fast_plan.kernels}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     print("fast vs exact:")
     print(f"  ray angle     mean {angles.mean():.4f} deg, p99 {np.percentile(angles, 99):.4f} deg, "
           f"max {angles.max():.4f} deg")
