@@ -15,10 +15,14 @@ are written by another process, so their generation never counts. Only figures m
 now are printed, with the date, the CPU's flags and the load average while it ran.
 
     python bench/bench_model.py [--pairs 7] [--weights model.safetensors] [--threads 2]
+                                [--kernels auto|torch|onednn-bf16]
+
+`--kernels torch` times fast mode with torch's own kernels (the AMX path), on any CPU.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import resource
@@ -125,7 +129,7 @@ def cpu_description() -> tuple[str, str]:
         f"; no {' '.join(lacks)}" if lacks else "")
 
 
-def run(weights: str, pairs: int, threads: int) -> int:
+def run(weights: str, pairs: int, threads: int, kernels: str = "auto") -> int:
     import numpy as np
     import torch
     torch.set_num_threads(threads)
@@ -143,6 +147,8 @@ def run(weights: str, pairs: int, threads: int) -> int:
     pred = model.load(weights, device="cpu")
     load_s = time.perf_counter() - t0
     plans = {"exact": precision.plan(pred.device, "exact"), "fast": precision.plan(pred.device, "fast")}
+    if kernels != "auto" and plans["fast"].effective == "fast":
+        plans["fast"] = dataclasses.replace(plans["fast"], kernels=kernels)
     if plans["fast"].note:
         print(f"note: {plans['fast'].note}")
     image = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
@@ -217,6 +223,8 @@ def main() -> int:
     ap.add_argument("--weights", help="ViT-S checkpoint (default: the fixture weights, tests/fixture_weights.py)")
     ap.add_argument("--pairs", type=int, default=7, help="timed exact/fast pairs (default 7)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--kernels", choices=("auto", "torch", "onednn-bf16"), default="auto",
+                    help="fast mode's CPU kernels (default: what this CPU picks; model/precision.py)")
     args = ap.parse_args()
     if args.pairs < 1 or args.threads < 1:
         print("error: --pairs and --threads must be at least 1", file=sys.stderr)
@@ -226,7 +234,7 @@ def main() -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     with tempfile.TemporaryDirectory() as tmp:
         weights = args.weights or str(fixture_weights(Path(tmp) / "model.safetensors"))
-        return run(weights, args.pairs, args.threads)
+        return run(weights, args.pairs, args.threads, args.kernels)
 
 
 if __name__ == "__main__":
