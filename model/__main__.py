@@ -1,4 +1,6 @@
 """`python -m model --weights W --image I --out O.npz [--ply O.ply] ...`: one image → one .npz.
+`python -m model frames VIDEO --frames A-B --out DIR ...`: video frames → one .npz each
+(model/frames_cli.py).
 
 Exit status, as for every command line of this project: 0 success; 2 bad input or usage (one
 line `error: ...` on stderr, and no output file: results are written to a temporary file beside
@@ -32,8 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='a camera JSON file {"name": ..., "params": [...]} (Pinhole, OPENCV, '
                         "Fisheye624, MEI, EUCM, Spherical) in input-image pixels")
     p.add_argument("--rays", default=None, help="a .npy (H, W, 3) ray map at the input size")
-    p.add_argument("--resolution-level", type=int, default=9,
-                   help="0..9 picks the network resolution band (official scripts: 9); -1 = the whole band")
+    p.add_argument("--resolution-level", default="9",
+                   help="0..9 picks the network resolution band (official scripts: 9)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or mps (default cpu)")
     p.add_argument("--precision", default="exact", choices=("exact", "fast"),
                    help="exact (fp32, default) or fast: bf16 on CPUs with AMX / AVX-512-BF16, fp16 "
@@ -48,8 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> None:
     from . import runner
     # Cheap checks first, so a typo is reported before the weights are read.
-    runner.check_outputs(args.out, args.ply, args.image)
-    runner.check_level(args.resolution_level)
+    weights = args.weights if args.weights and os.path.isfile(args.weights) else None
+    runner.check_outputs(args.out, args.ply, args.image,
+                         {"--camera": args.camera, "--rays": args.rays, "--weights": weights})
+    level = runner.check_level(args.resolution_level, whole_band=False)
     from .images import load_image
     image = load_image(args.image)
     camera = runner.load_camera(args.camera)
@@ -62,7 +66,7 @@ def run(args: argparse.Namespace) -> None:
                           precision=args.precision)
     rays = runner.load_rays(args.rays, image.shape[:2])
     runner.predict_to_files(pred, image, args.out, camera=camera, rays=rays,
-                            resolution_level=args.resolution_level, ply=args.ply)
+                            resolution_level=level, ply=args.ply)
     if pred.demo:  # after success, so that a failure stays one line
         sys.stderr.write("note: used the bundled DEMO model (small, trained on synthetic scenes "
                          "only; its camera estimate is not reliable); for real photos pass "
@@ -72,31 +76,38 @@ def run(args: argparse.Namespace) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     from .threads import passive_openmp_waits
     passive_openmp_waits()   # before torch loads
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["frames"]:   # video frames → per-frame files (a farm node's Infer task)
+        from .frames_cli import main as frames_main
+        return frames_main(argv[1:])
     args = build_parser().parse_args(argv)
+    from .exit_status import exit_status
+    return exit_status(lambda: run(args), interrupted=_interrupted_line(args.out))
+
+
+def _stamp(path: str) -> int | None:
     try:
-        run(args)
-    except UniK3DError as exc:
-        sys.stderr.write(f"error: {_one_line(exc)}\n")
-        return 2
-    except KeyboardInterrupt:
-        sys.stderr.write("error: interrupted\n")
-        return 130
-    except MemoryError:
-        sys.stderr.write("error: out of memory (try a lower --resolution-level)\n")
-        return 2
-    except Exception as exc:  # a bug or an environment failure: still one line unless debugging
-        if os.environ.get("UNIK3D_DEBUG"):
-            raise
-        sys.stderr.write(f"error: unexpected {type(exc).__name__}: {_one_line(exc)} "
-                         "(set UNIK3D_DEBUG=1 for a traceback)\n")
-        return 1
-    return 0
+        return os.stat(path).st_mtime_ns
+    except (OSError, ValueError, TypeError):
+        return None
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text[:500] if text else type(exc).__name__
+def _interrupted_line(out: str):
+    """What a Ctrl-C says: the outputs are renamed into place all together
+    (runner.write_outputs), so a new --out means every output was written in full."""
+    before = _stamp(out)
+
+    def line() -> str:
+        after = _stamp(out)
+        if after is not None and after != before:
+            return "interrupted after every output had been written (they are complete)"
+        return "interrupted; nothing written"
+
+    return line
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the run has ended and said how
+    sys.exit(code)

@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import AddonError
+from ..geometry.sampling import CV_TO_LOCAL
 from .fuse import merge_voxels, voxel_index, voxel_keys, weights_from_confidence
-from .grid import CV_TO_LOCAL
 from .project import frame_projector
 from .solve_scale import grid_distances, nearest_distance, sample_distance
 
@@ -104,7 +104,7 @@ class SurfaceFusion:
         self.frames += 1
         if len(self.keys) > MAX_VOXELS:
             raise AddonError(f"fuse mesh: the set needs more than {MAX_VOXELS:,} voxels of "
-                             f"{self.voxel:.3f} m after {self.frames} frames; use a larger mesh voxel "
+                             f"{self.voxel:.3g} m after {self.frames} frames; use a larger mesh voxel "
                              "or fuse fewer frames")
 
     def _merge(self, keys, w, wd, cw, wc) -> None:

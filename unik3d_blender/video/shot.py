@@ -25,14 +25,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import bpy
 import numpy as np
 
-import bpy
-
-from ..camera_fit import fit_pinhole
 from ..errors import AddonError
-from . import along, attrs, build, pc2
-from .grid import CV_TO_LOCAL, DEFAULT_MAX_VERTICES, Grid, auto_stride
+from ..geometry.sampling import CV_TO_LOCAL
+from ..lens.camera_fit import fit_pinhole
+from ..worker.protocol import LoadSettings
+from . import along, attrs, build, cache_check, pc2
+from .grid import DEFAULT_MAX_VERTICES, Grid, auto_stride
 from .strip import Source
 
 META_VERSION = 1
@@ -89,7 +90,7 @@ def load_meta(meta_path: str | os.PathLike) -> dict | None:
     """A cache's JSON with its per-frame records, or None."""
     meta_path = Path(meta_path)
     meta = _read_json(meta_path)
-    if meta is not None:
+    if isinstance(meta, dict):
         meta["records"] = _read_records(records_path(meta_path))
     return meta
 
@@ -441,14 +442,14 @@ def run(job: ShotJob, runner: Runner, on_progress: Callable[[ShotJob], None] | N
     return job.finish(reply)
 
 
-def worker_runner(python: str | None = None, weights: str | None = None, device: str = "cpu",
-                  allow_network: bool = False, precision: str = "exact") -> Runner:
-    """A runner that uses the add-on's worker process (started and loaded as needed)."""
-    from .. import worker_client
+def worker_runner(python: str, load: LoadSettings) -> Runner:
+    """A runner that uses the add-on's worker process from `python` (started and loaded as
+    needed)."""
+    from ..worker import client as worker_client
 
     def runner(request: dict, on_event: Callable[[dict], None]) -> dict:
         worker = worker_client.get_worker(python)
-        worker.ensure_loaded(weights, device, allow_network, precision=precision)
+        worker.ensure_loaded(load)
         try:
             reply = worker.request(request, on_event=on_event)
             # Carried along so the end-of-run message can say when the demo model was used.
@@ -468,19 +469,25 @@ def worker_runner(python: str | None = None, weights: str | None = None, device:
 def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
     """Join the finished chunks in a cache folder into `<out_tag>.pc2` / `.json` (one shot).
 
-    Chunks must share settings apart from their range and follow each other without gap or
-    overlap (each starts one step after the previous one ends). Returns the new JSON path.
+    Chunks (`frames_<first>-<last>.json`, the ranges farm engines cut: 1-44, 45-87, 88-130, or
+    single frames) are taken in numeric order of their frames, must share settings apart from
+    their range and follow each other without gap or overlap (each starts one step after the
+    previous one ends); a gap or an overlap is refused naming its frames and chunks. A chunk
+    task run again (retried) resumes its own files, so combining again gives the same shot.
+    Returns the new JSON path.
     """
     cache_dir = Path(cache_dir)
     metas = []
     for path in sorted(cache_dir.glob("frames_*.json")):
         meta = load_meta(path)
-        if not meta or meta.get("version") != META_VERSION:
+        if meta is None:
+            continue
+        if cache_check.check_meta(meta, path).get("version") != META_VERSION:
             continue
         metas.append((path, meta))
     if not metas:
         raise AddonError(f"{cache_dir}: no finished chunks to combine")
-    metas.sort(key=lambda pm: pm[1]["settings"]["video_frames"][0])
+    metas.sort(key=lambda pm: (pm[1]["settings"]["video_frames"][0], pm[1]["settings"]["video_frames"][-1]))
     base = metas[0][1]
     keys = ("video", "step", "resolution_level", "lock_lens", "max_vertices", "model")
     records, timeline, frames, parts = [], [], [], []
@@ -494,9 +501,12 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
         if len(meta["records"]) != len(s["video_frames"]):
             raise AddonError(f"{path.name}: chunk is unfinished ({len(meta['records'])} of "
                              f"{len(s['video_frames'])} frames); run it again to finish it")
-        if frames and s["video_frames"][0] != frames[-1] + s["step"]:
-            raise AddonError(f"{path.name}: chunk starts at frame {s['video_frames'][0]}, "
-                             f"expected {frames[-1] + s['step']} (gap or overlap)")
+        if frames:
+            _check_follows(parts[-1].with_suffix(".json").name, frames[-1], path.name,
+                           s["video_frames"], s["step"])
+        cache_check.check_pc2(path.with_suffix(".pc2"), Grid(*meta["grid"]).n_vertices, len(meta["records"]))
+        cache_check.check_attrs(attrs.path_for(path.with_suffix(".pc2")), Grid(*meta["grid"]).n_vertices,
+                                len(meta["records"]))
         frames += s["video_frames"]
         timeline += s["timeline"]
         records += meta["records"]
@@ -517,6 +527,22 @@ def combine(cache_dir: str | os.PathLike, out_tag: str = "shot") -> Path:
     return out_json
 
 
+def _check_follows(before: str, last: int, name: str, chunk: list[int], step: int) -> None:
+    """A chunk must start one step after the one before it ends: else name the frames."""
+    first = chunk[0]
+    if first <= last:
+        shared = [n for n in chunk if n <= last]
+        which = f"frame {shared[0]}" if len(shared) == 1 else f"frames {shared[0]}-{shared[-1]}"
+        raise AddonError(f"{name} and {before} overlap on {which}; remove one of them, or the "
+                         "chunk that was run with another range")
+    if first != last + step:
+        gap = list(range(last + step, first, step))
+        which = f"frame {gap[0]} is" if len(gap) == 1 else f"frames {gap[0]}-{gap[-1]} are"
+        every = f":{step}" if step > 1 else ""
+        raise AddonError(f"{which} missing between {before} and {name}; run that chunk "
+                         f"(--frames {gap[0]}-{gap[-1]}{every}) into this cache")
+
+
 def build_from_cache(meta_path: str | os.PathLike, scene=None, blend_dir: str | None = None,
                      outputs: tuple[str, ...] = ("mesh", "points", "camera"),
                      along_camera: str | None = None) -> dict:
@@ -529,9 +555,11 @@ def build_from_cache(meta_path: str | os.PathLike, scene=None, blend_dir: str | 
     meta = load_meta(meta_path)
     if not meta or not meta.get("grid") or not meta.get("records"):
         raise AddonError(f"{meta_path}: not a UniK3D shot cache (or it has no frames yet)")
+    cache_check.check_meta(meta, meta_path)
     s = meta["settings"]
     grid = Grid(*meta["grid"])
     pc2_path = meta_path.with_suffix(".pc2")
+    cache_check.check_pc2(pc2_path, grid.n_vertices, min(len(meta["records"]), pc2.read_header(pc2_path)["samples"]))
     head, data = pc2.read(pc2_path)
     if head["points"] != grid.n_vertices:
         raise AddonError(f"{pc2_path}: point count {head['points']} does not match the grid")
