@@ -19,7 +19,8 @@ import torch.nn.functional as F
 from .kernels import onednn_bf16_on
 
 # Score elements (heads x queries x keys) per block: 2^22 bf16 values (8 MiB, a quarter of the
-# test CPU's L3), held twice (scores, then probabilities).
+# test CPU's L3). The softmax overwrites the scores with the probabilities: one buffer instead of
+# two stays in cache (about a tenth less time per layer, measured on one thread).
 BLOCK_ELEMENTS = 1 << 22
 
 _softmax_out = torch.ops.aten._softmax.out
@@ -53,7 +54,7 @@ def blocked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     (B, N, H·dv) like `attend`.
 
     Each product accumulates in fp32 inside oneDNN and is stored in q's dtype; the softmax reads
-    those scores, works in fp32 and writes the probabilities in q's dtype (as the flash kernel
+    those scores, works in fp32 and writes the probabilities over them in q's dtype (as the flash kernel
     does before its second product). The queries and outputs are laid out block-major once, so
     every matrix multiply sees contiguous operands (torch copies any other layout before handing
     it to oneDNN, every call)."""
@@ -76,12 +77,11 @@ def blocked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     v3 = v.reshape(bh, m, dv).contiguous()
     ob = q.new_empty(blocks, bh, rows, dv)
     scores = q.new_empty(bh, rows, m)
-    probs = torch.empty_like(scores)
     scale = d ** -0.5
     for i in range(blocks):
         torch.baddbmm(scores, qb[i], k_t, beta=0.0, alpha=scale, out=scores)
-        _softmax_out(scores, -1, False, out=probs)
-        torch.bmm(probs, v3, out=ob[i])
+        _softmax_out(scores, -1, False, out=scores)     # row by row: safe in place
+        torch.bmm(scores, v3, out=ob[i])
     # (blocks, B, H, rows, dv) -> (B, blocks·rows, H·dv), the padding rows dropped.
     out = ob.view(blocks, b, h, rows, dv).permute(1, 0, 3, 2, 4).reshape(b, blocks * rows, h * dv)
     return out[:, :n]
