@@ -10,9 +10,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .attention import attend
 from .config import Arch
 from .errors import UniK3DError
-from .layers import LayerScale
+from .layers import LayerScale, Linear
+from .precision import bf16_autocast, fp32_region
 
 
 class PatchEmbed(nn.Module):
@@ -28,24 +30,23 @@ class Attention(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.heads = heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
+        self.qkv = Linear(dim, 3 * dim)
+        self.proj = Linear(dim, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, c = x.shape
         qkv = self.qkv(x).view(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
-        return self.proj(y.transpose(1, 2).reshape(b, n, c))
+        return self.proj(attend(qkv[0], qkv[1], qkv[2]))
 
 
 class Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int) -> None:
         super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim)
+        self.fc1 = Linear(dim, hidden)
+        self.fc2 = Linear(hidden, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(F.gelu(self.fc1(x)))
+        return self.fc2(self.fc1.forward_gelu(x))
 
 
 class Block(nn.Module):
@@ -99,7 +100,15 @@ class Encoder(nn.Module):
         if H % p or W % p:
             raise UniK3DError(f"network input {H}x{W} is not a multiple of the patch size {p}")
         h, w = H // p, W // p
-        tokens = self.patch_embed(x)
+        if bf16_autocast(x):
+            # Under a bf16 autocast the patch embedding stays fp32 (1.3 GFLOP of ViT-S's ~500):
+            # in bf16 the image and these weights lose all but 8 bits of mantissa before anything
+            # else, and on the demo model's held-out images that alone moved the predicted FoV
+            # by up to 2.5 degrees (bench/bench_precision.py).
+            with fp32_region(x):
+                tokens = self.patch_embed(x.float())
+        else:
+            tokens = self.patch_embed(x)
         # (Under CUDA autocast the fp16 patch tokens are promoted to fp32 by this cat, as in the
         # official code; the positional embedding is then added in the tokens' dtype.)
         tokens = torch.cat([self.cls_token.expand(b, -1, -1), tokens], dim=1)

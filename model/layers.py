@@ -8,6 +8,30 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import packed
+from .attention import attend
+from .kernels import onednn_bf16_on
+from .precision import autocast_off, bf16_autocast
+
+
+class Linear(nn.Linear):
+    """nn.Linear (same parameters and state-dict names) that, in fast mode on an AVX512-BF16 CPU
+    (kernels.onednn_bf16), multiplies with prepacked bf16 weights (model/packed.py)."""
+
+    def _packed_path(self, x: torch.Tensor) -> bool:
+        return onednn_bf16_on() and x.device.type == "cpu" and bf16_autocast(x) and packed.available()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self._packed_path(x):
+            return packed.linear(self, x)
+        return super().forward(x)
+
+    def forward_gelu(self, x: torch.Tensor) -> torch.Tensor:
+        """gelu(self(x)), exact (erf) GELU; fused into the matrix multiply on the packed path."""
+        if self._packed_path(x):
+            return packed.linear(self, x, gelu=True)
+        return F.gelu(super().forward(x))
+
 
 class LayerScale(nn.Module):
     """Per-channel residual gain (`*.gamma` in the checkpoints)."""
@@ -26,11 +50,11 @@ class MLP(nn.Module):
     def __init__(self, dim: int, expansion: int = 4, output_dim: int | None = None) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
-        self.proj1 = nn.Linear(dim, dim * expansion)
-        self.proj2 = nn.Linear(dim * expansion, output_dim or dim)
+        self.proj1 = Linear(dim, dim * expansion)
+        self.proj2 = Linear(dim * expansion, output_dim or dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj2(F.gelu(self.proj1(self.norm(x))))
+        return self.proj2(self.proj1.forward_gelu(self.norm(x)))
 
 
 def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
@@ -49,11 +73,11 @@ class AttentionBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.mlp = MLP(dim, expansion)
-        self.kv = nn.Linear(dim, 2 * dim, bias=False)
-        self.q = nn.Linear(dim, dim, bias=False)
+        self.kv = Linear(dim, 2 * dim, bias=False)
+        self.q = Linear(dim, dim, bias=False)
         self.norm_attnx = nn.LayerNorm(dim)
         self.norm_attnctx = nn.LayerNorm(dim)
-        self.out = nn.Linear(dim, dim, bias=False)
+        self.out = Linear(dim, dim, bias=False)
         if layer_scale:
             self.ls1_1 = LayerScale(dim)
             self.ls2 = LayerScale(dim)
@@ -71,8 +95,7 @@ class AttentionBlock(nn.Module):
         v = kv[:, :, 1].transpose(1, 2)
         if pos is not None:
             q = q + split_heads(pos, self.heads)
-        y = F.scaled_dot_product_attention(q, k, v)
-        return self.out(y.transpose(1, 2).reshape(b, n, d))
+        return self.out(attend(q, k, v))
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
                 pos: torch.Tensor | None = None) -> torch.Tensor:
@@ -108,6 +131,12 @@ class ResidualConvUnit(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.conv1(F.leaky_relu(x, 0.01))                 # x is kept for the residual
         y = self.conv2(F.leaky_relu(y, 0.01, inplace=True))
+        if bf16_autocast(x):
+            # Autocast would widen this to fp32 (gamma is fp32) only for the next convolution to
+            # round it back to bf16, a copy each way of the decoder's largest activations.
+            # torch's bf16 addcmul computes in fp32 and rounds once.
+            with autocast_off(x):
+                return torch.addcmul(x.to(y.dtype), self.gamma.to(y.dtype), y)
         return torch.addcmul(x, self.gamma, y)
 
 

@@ -4,7 +4,9 @@ the hardware runs it natively).
 fast means: bf16 autocast on CPUs with native bf16 arithmetic (AMX or AVX-512-BF16), fp16 autocast
 on CUDA (what the official `infer` does), fp16 autocast on MPS. Elsewhere bf16 would be emulated
 and slower than fp32, so fast falls back to exact and says so in one line. In every case the SH
-ray field, the camera head and the final geometry stay fp32 (see `fp32_region`).
+ray field, the camera head and the final geometry stay fp32 (see `fp32_region`). On an
+AVX-512-BF16 CPU without AMX, fast mode also runs its attention and linear layers on kernels built
+on oneDNN's bf16 matrix multiplies (model/kernels.py).
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from typing import Callable, ContextManager
 
 import torch
 
+from .kernels import onednn_bf16
 from .errors import UniK3DError
 
 PRECISIONS = ("exact", "fast")
@@ -76,19 +79,22 @@ def _mps_fp16_autocast() -> bool:
 @dataclass(frozen=True)
 class Plan:
     """What a predictor runs with: `requested` by the caller, `effective` after the hardware
-    check, the autocast dtype (None for exact) and a one-line `note` when fast fell back."""
+    check, the autocast dtype (None for exact), a one-line `note` when fast fell back, and the
+    kernels: "torch" (torch's own) or "onednn-bf16" (model/kernels.py: blocked attention and
+    prepacked linear layers, bf16 on the CPU)."""
     requested: str
     effective: str
     dtype: torch.dtype | None
     device_type: str
     note: str = ""
+    kernels: str = "torch"
 
     def autocast(self) -> ContextManager:
         if self.dtype is None:
             # cuDNN convolutions default to TF32 (10-bit mantissa) for fp32 tensors: exact means
             # IEEE fp32 there too.
             return ieee_fp32() if self.device_type == "cuda" else nullcontext()
-        return torch.autocast(device_type=self.device_type, dtype=self.dtype)
+        return _fast(self.device_type, self.dtype, self.kernels == "onednn-bf16")
 
 
 def tf32_switches() -> list[tuple[object, str, object]]:
@@ -103,6 +109,12 @@ def tf32_switches() -> list[tuple[object, str, object]]:
         else:
             out.append((legacy, "allow_tf32", False))
     return out
+
+
+@contextmanager
+def _fast(device_type: str, dtype: torch.dtype, onednn: bool):
+    with torch.autocast(device_type=device_type, dtype=dtype), onednn_bf16(onednn):
+        yield
 
 
 @contextmanager
@@ -137,18 +149,38 @@ def plan(device: torch.device, precision: object = DEFAULT,
     if kind == "cpu":
         feature = (cpu_bf16 or native_cpu_bf16)()
         if feature:
-            return Plan("fast", "fast", torch.bfloat16, kind)
+            # Without AMX, torch's flash kernel multiplies its bf16 tiles more slowly than its
+            # fp32 ones (measured on an AVX512-BF16 EPYC), while oneDNN's batched bf16 matmul
+            # reaches the CPU's bf16 GEMM rate: blocked attention (model/attention.py), and linear
+            # layers whose weights are packed once (model/packed.py). With AMX the flash kernel
+            # multiplies on the AMX tiles (oneDNN brgemm) and keeps its scores in cache, whereas
+            # the blocked kernel writes every block's scores and probabilities out and reads them
+            # back; neither kernel has been measured on AMX here, so AMX keeps torch's kernels,
+            # the fast path it had before.
+            kernels = "torch" if feature == "AMX-BF16" else "onednn-bf16"
+            return Plan("fast", "fast", torch.bfloat16, kind, kernels=kernels)
         return Plan("fast", "exact", None, kind,
                     "fast precision: this CPU has no native bf16 (AMX or AVX-512-BF16), where bf16 "
                     "would be slower than fp32; running exact (fp32)")
     return Plan("fast", "exact", None, kind, f"fast precision: not available on {kind}; running exact")
 
 
-def fp32_region(x: torch.Tensor) -> ContextManager:
-    """Autocast off on x's device: the code inside runs in the dtype of its inputs (fp32)."""
+def autocast_off(x: torch.Tensor) -> ContextManager:
+    """Autocast off on x's device: the code inside runs in the dtype of its inputs."""
     if torch.is_autocast_enabled(x.device.type):
         return torch.autocast(device_type=x.device.type, enabled=False)
     return nullcontext()
+
+
+def fp32_region(x: torch.Tensor) -> ContextManager:
+    """Autocast off on x's device, for code whose inputs are fp32: it then runs in fp32."""
+    return autocast_off(x)
+
+
+def bf16_autocast(x: torch.Tensor) -> bool:
+    """Whether a bf16 autocast is on for x's device (fast mode on a CPU)."""
+    kind = x.device.type
+    return torch.is_autocast_enabled(kind) and torch.get_autocast_dtype(kind) == torch.bfloat16
 
 
 def report(note: str) -> None:
