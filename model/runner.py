@@ -44,7 +44,9 @@ def check_output(path: str | os.PathLike, what: str = "output") -> Path:
 
 def _probe(out: Path, what: str) -> None:
     """Create and remove a file beside `out`: permissions say nothing for root, nor for
-    read-only file systems, /proc or /sys, so only a real write tells."""
+    read-only file systems, /proc or /sys, so only a real write tells. The add-on's
+    `validate.probe_folder` does the same; neither package imports the other (model/ runs
+    without the add-on on farm nodes, the add-on never loads torch), so each keeps its own."""
     try:
         fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=out.parent)
     except OSError as exc:
