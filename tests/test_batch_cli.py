@@ -118,7 +118,8 @@ def test_bad_input_in_the_list_is_refused_before_any_work(tmp_path, weights):
                          ([alpha, beta, "--ply", out / "old.ply"], "--ply with 2 photos names an existing folder"),
                          ([alpha, beta, "--ply", out / "new"], "names an existing folder"),
                          ([alpha, beta, "--export-scene", out / "s.usda"], "names one file"),
-                         ([alpha, beta, "--preview", tmp_path / "set"], "would overwrite the input (photo 1")):
+                         ([alpha, beta, "--preview", tmp_path / "set"], "would overwrite the input (photo 1"),
+                         ([alpha, beta, "--frames", "1"], "several photos are reconstructed without --frames")):
         proc = run_cli([*args, *blend], tmp_path / "tmp")
         _refused(proc, out, tmp_path / "set", before=before, needle=needle)
         assert "photo 1/" not in proc.stderr     # refused before the worker was asked anything

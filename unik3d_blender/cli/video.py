@@ -232,7 +232,15 @@ def _options(args, step: int) -> ShotOptions:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    inputs = [a for a in rest if not a.startswith("-")]
+    if inputs and args.video:
+        # Several inputs with --frames / --combine: argparse would only say "unrecognized".
+        parser.error(f"the video command takes one movie or still; {args.video} and {inputs[0]} were given "
+                     "(several photos are reconstructed without --frames or --combine)")
+    if rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
 
     def cleanup() -> None:
         from ..worker import client
