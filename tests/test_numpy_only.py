@@ -26,7 +26,7 @@ PKG = ROOT / "unik3d_blender"
 NUMPY_ONLY_FOLDERS = ("lens",)
 # Bottom to top: a folder (or top-level module) may import the ones before it, never after.
 LAYERS = (
-    "errors", "choices", "validate", "compat",
+    "errors", "files", "choices", "validate", "compat",
     "lens", "prediction",
     "geometry", "camera", "layout", "render", "handoff",
     "worker", "pipeline", "video", "farm",

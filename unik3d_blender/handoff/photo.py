@@ -19,6 +19,7 @@ import numpy as np
 from .. import validate
 from ..camera.rays import camera_rays
 from ..errors import AddonError
+from ..files import write_replacing
 from ..geometry.materials import image_pixels_u8
 from ..geometry.sampling import CV_TO_LOCAL, sample_indices
 from ..lens.camera_fit import CameraFit
@@ -78,19 +79,6 @@ def _fit(rays: np.ndarray | None) -> CameraFit:
     return fit_camera(rays)
 
 
-def _staged(path: str, write) -> str:
-    tmp = f"{path}.part{os.getpid()}.exr"
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise AddonError(f"{path}: cannot write the passes ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
-
-
 def _rig_camera(rig_obj):
     from ..camera import rig
     return next((o for o in rig_obj.children if rig.is_rig_camera(o)), None)
@@ -105,7 +93,8 @@ def write_prediction_passes(path: str | os.PathLike, pred: Prediction, rig_obj, 
     frame, notes = frame_for(rig_obj, _rig_camera(rig_obj), pred.width, pred.height, up_axis,
                              pred.rays, fit, scale)
     rows = passes.array_rows(pred.points, pred.confidence, pred.image)
-    return _staged(path, lambda tmp: passes.write(tmp, rows, frame, up_axis, half, notes))
+    return write_replacing(path, lambda tmp: passes.write(tmp, rows, frame, up_axis, half, notes),
+                           "the passes", ".exr")
 
 
 def _mesh_of(rig_obj):
@@ -214,4 +203,5 @@ def write_scene_passes(path: str | os.PathLike, rig_obj, *, up_axis: str = "Z", 
     # The mesh's vertices already carry Set Scale: no scale here.
     frame, notes = frame_for(rig_obj, camera, w, h, up_axis)
     notes["source"] = f"mesh vertices every {int(_mesh_of(rig_obj)['unik3d_mesh_step'])} pixels"
-    return _staged(path, lambda tmp: passes.write(tmp, rows, frame, up_axis, half, notes))
+    return write_replacing(path, lambda tmp: passes.write(tmp, rows, frame, up_axis, half, notes),
+                           "the passes", ".exr")

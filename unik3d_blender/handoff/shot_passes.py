@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import validate
 from ..errors import AddonError
+from ..files import write_replacing
 from ..lens.rays import camera_props
 from . import passes
 from .lens import export_pinhole
@@ -116,15 +117,11 @@ def write_shot_passes(job, folder: str | os.PathLike, *, up_axis: str = "Z", hal
             scale = float(scales[i]) if scales and i < len(scales) else 1.0
             frame = passes.Frame(up @ _pose(holder, depsgraph), w, h, pinhole, scale)
             path = os.path.join(folder, file_name(job.name, plate_number(job.source, rec["v"])))
-            tmp = f"{path}.part{os.getpid()}.exr"
-            try:
-                passes.write(tmp, passes.array_rows(points, conf, image), frame, up_axis, half,
-                             dict(notes, frame=str(rec["t"])))
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.remove(tmp)
-            written.append(path)
+            rows = passes.array_rows(points, conf, image)
+            notes_here = dict(notes, frame=str(rec["t"]))
+            written.append(write_replacing(   # write(tmp) runs before the loop moves on
+                path, lambda tmp, r=rows, f=frame, n=notes_here: passes.write(tmp, r, f, up_axis, half, n),
+                "the passes", ".exr"))
     except OSError as exc:
         raise AddonError(f"{folder}: cannot write the passes ({exc.strerror or exc})") from None
     finally:

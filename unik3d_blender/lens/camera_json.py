@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import AddonError
+from ..files import write_replacing
 from .camera_fit import CameraFit, angles_deg
 from .least_squares import levenberg_marquardt
 from .rays import camera_props, fit_side, rays_from_props, sensor_mm
@@ -234,15 +235,11 @@ def write_camera_json(source: Any, path: str | os.PathLike, width: int | None = 
     if not os.path.isdir(folder):
         raise AddonError(f"{path}: folder {folder} does not exist")
     cam, err = export_camera_json(source, width, height)
-    tmp = f"{path}.part{os.getpid()}"
-    try:
+
+    def write(tmp: str) -> None:
         with open(tmp, "w", encoding="utf-8") as fh:
             json.dump(cam, fh, indent=1)
             fh.write("\n")
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise AddonError(f"{path}: cannot write the camera JSON ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+
+    write_replacing(path, write, "the camera JSON")
     return err
