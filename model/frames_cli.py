@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Sequence
 
 from .errors import UniK3DError
+from .runner import probe_folder
 
 FORMAT = "unik3d-frame-predictions"
 VERSION = 1
@@ -104,8 +105,9 @@ def _out_dir(path: str) -> Path:
     probe = out
     while not probe.exists():
         probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK):
-        raise UniK3DError(f"{out}: cannot create or write this folder ({probe} is not writable)")
+    if not probe.is_dir():
+        raise UniK3DError(f"{out}: cannot create this folder ({probe} is not a folder)")
+    probe_folder(probe, f"{out}: --out")
     return out
 
 

@@ -38,22 +38,23 @@ def check_output(path: str | os.PathLike, what: str = "output") -> Path:
         raise UniK3DError(f"{out}: {what} exists and is not a plain file (a device, pipe or socket)")
     if not out.parent.is_dir():
         raise UniK3DError(f"{out}: {what} folder {out.parent} does not exist")
-    _probe(out, what)
+    probe_folder(out.parent, f"{out}: {what}")
     return out
 
 
-def _probe(out: Path, what: str) -> None:
-    """Create and remove a file beside `out`: permissions say nothing for root, nor for
-    read-only file systems, /proc or /sys, so only a real write tells. The add-on's
-    `validate.probe_folder` does the same; neither package imports the other (model/ runs
-    without the add-on on farm nodes, the add-on never loads torch), so each keeps its own."""
+def probe_folder(folder: Path, subject: str) -> None:
+    """Create and remove a file in `folder`: permissions say nothing for root, nor for
+    read-only file systems, /proc or /sys, so only a real write tells. `subject` opens the
+    message ("<path>: the output"). The add-on's `validate.probe_folder` does the same; neither
+    package imports the other (model/ runs without the add-on on farm nodes, the add-on never
+    loads torch), so each keeps its own."""
     try:
-        fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=out.parent)
+        fd, probe = tempfile.mkstemp(prefix=".unik3d_probe_", dir=folder)
     except OSError as exc:
         why = {errno.ENOENT: "it takes no new files", errno.EROFS: "read-only file system",
                errno.EACCES: "permission denied", errno.EPERM: "not permitted",
                errno.ENOSPC: "no space left"}.get(exc.errno, exc.strerror or str(exc))
-        raise UniK3DError(f"{out}: {what} cannot be written in {out.parent} ({why})") from None
+        raise UniK3DError(f"{subject} cannot be written in {folder} ({why})") from None
     os.close(fd)
     os.remove(probe)
 

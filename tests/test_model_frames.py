@@ -215,3 +215,11 @@ def test_a_locked_lens_is_estimated_once_and_every_chunk_conditions_on_it(clip, 
     assert_same_frames(files(out), files(tmp_path / "one"))
     res = run_frames(clip, "--frames", "1-2", "--lock-lens", "--out", out, *LEVEL)
     assert res.returncode == 2 and "another lens frames" in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("out", ["/proc/unik3d_frames", "/proc/unik3d/frames", "/sys/unik3d_frames"])
+def test_an_output_folder_that_cannot_be_made_is_one_line_exit_2(clip, out):
+    """Root may write anywhere by its permissions; /proc and /sys take no new files even then."""
+    res = run_frames(clip, "--frames", "1", "--out", out, *LEVEL)
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and f"{out}: --out cannot be written in" in lines[0], res.stderr
