@@ -199,6 +199,9 @@ def test_the_bundle_folder_is_new_empty_or_ours(tmp_path):
         farm_bundle.write_bundle(tmp_path / "file", s)
     with pytest.raises(AddonError, match="does not exist"):
         farm_bundle.write_bundle(tmp_path / "no" / "job", s)
+    for place in ("/proc", "/sys"):    # no new files there, even for root
+        with pytest.raises(AddonError, match=f"the farm bundle cannot be written in {place}"):
+            farm_bundle.write_bundle(f"{place}/unik3d_job", s)
     first = farm_bundle.write_bundle(tmp_path / "job", s).read_text()
     again = farm_bundle.write_bundle(tmp_path / "job", s).read_text()   # rewriting our own bundle
     assert first == again

@@ -31,6 +31,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from .. import validate
 from ..errors import AddonError
 from . import yaml_out
 from .frames import format_shot
@@ -433,9 +434,9 @@ def check_folder(folder: str | os.PathLike) -> Path:
                              "choose a new folder")
     elif not folder.parent.is_dir():
         raise AddonError(f"{folder}: folder {folder.parent} does not exist")
-    target = folder if folder.exists() else folder.parent
-    if not os.access(target, os.W_OK) or not os.access(folder.parent, os.W_OK):
-        raise AddonError(f"{folder}: not writable")
+    # The bundle is made beside it under a temporary name and renamed: its parent must take files
+    # (a real write: permissions say nothing for root, /proc or a read-only mount).
+    validate.probe_folder(str(folder.parent), f"{folder}: the farm bundle")
     return folder
 
 
