@@ -103,7 +103,7 @@ def _state(bpy) -> dict:
     ("missing/cam.fbx", "for the camera export does not exist"),
     ("file.txt/cam.abc", "for the camera export does not exist"),
     ("cam.obj", "camera export format by extension: .fbx, .abc, .usd, .usda or .usdc (got .obj)"),
-    ("folder.usd", "the camera export target is a directory"),
+    ("folder.usd", "the camera export is a directory"),
 ])
 def test_bad_export_target(bpy_fresh, gt_cases, tmp_path, target, message):
     from unik3d_blender.camera import export as camera_export
@@ -124,7 +124,7 @@ def test_read_only_folder_is_refused(bpy_fresh, gt_cases, tmp_path):
     from unik3d_blender.errors import AddonError
     made = _build(gt_cases)
     # /proc refuses new files even for root (a chmod-ed folder does not stop root).
-    with pytest.raises(AddonError, match="cannot write the camera export there"):
+    with pytest.raises(AddonError, match="^/proc/unik3d_cam.fbx: the camera export cannot be written in /proc "):
         camera_export.export_camera(made["camera"], "/proc/unik3d_cam.fbx")
 
 

@@ -127,6 +127,21 @@ def test_missing_folder_is_one_line(bpy_fresh, gt_cases, tmp_path):
         stmap_files.write_stmaps(cam, tmp_path / "nope")
 
 
+@pytest.mark.parametrize("folder", ["/proc", "/sys/kernel"])
+def test_a_folder_that_takes_no_files_is_refused_before_any_map(bpy_fresh, gt_cases, folder):
+    """Root passes every permission check, so the refusal must come from a real write attempt;
+    the Undistort/Redistort buttons call the same check before computing any map."""
+    from unik3d_blender.camera import stmap_files
+    from unik3d_blender.errors import AddonError
+    if not os.path.isdir(folder):
+        pytest.skip(f"no {folder} here")
+    cam = _camera(gt_cases, "room_pinhole")
+    images = len(bpy_fresh.data.images)
+    with pytest.raises(AddonError, match=f"^{folder}: the ST-map folder cannot be written in {folder} "):
+        stmap_files.write_stmaps(cam, folder)
+    assert len(bpy_fresh.data.images) == images
+
+
 def test_cli_stmap(gt_cases, tmp_path):
     from synth.writer import write_png
     path, _ = gt_cases["room_fisheye"]

@@ -12,6 +12,7 @@ import os
 import tempfile
 from typing import TYPE_CHECKING
 
+from .. import validate
 from ..errors import AddonError
 
 if TYPE_CHECKING:
@@ -30,17 +31,12 @@ def export_format(path: str | os.PathLike) -> str:
 
 
 def check_target(path: str | os.PathLike) -> str:
-    """An absolute, writable path for the export (the folder exists and may be written)."""
-    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    """The absolute path the export will write (a link followed to its file), refused in one line
+    when the format is unknown or the file cannot really be written there: a missing folder, one
+    that takes no new file (a read-only mount, /proc; a real write probe, since permissions say
+    nothing for root), a folder, device or read-only file in its place."""
     export_format(path)
-    if os.path.isdir(path):
-        raise AddonError(f"{path}: the camera export target is a directory")
-    folder = os.path.dirname(path)
-    if not os.path.isdir(folder):
-        raise AddonError(f"{path}: folder {folder} for the camera export does not exist")
-    if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
-        raise AddonError(f"{path}: cannot write the camera export there (permission denied)")
-    return path
+    return validate.check_output_file(path, "camera export")
 
 
 def _frame_range(obj: bpy.types.Object, scene: bpy.types.Scene) -> tuple[int, int, bool]:

@@ -7,6 +7,7 @@ import os
 import bpy
 import numpy as np
 
+from .. import validate
 from ..errors import AddonError
 from ..lens.stmap import STMAP_FILES, Pinhole, stmaps, target_pinhole
 from . import rig
@@ -32,13 +33,9 @@ def check_prediction(pred, exact_rig: str = "AUTO") -> None:
 
 
 def check_stmap_dir(folder: str | os.PathLike) -> str:
-    """An existing, writable folder for the ST-maps."""
-    folder = os.path.abspath(os.path.expanduser(os.fspath(folder)))
-    if not os.path.isdir(folder):
-        raise AddonError(f"{folder}: the ST-map folder does not exist")
-    if not os.access(folder, os.W_OK):
-        raise AddonError(f"{folder}: the ST-map folder is not writable")
-    return folder
+    """An existing folder the ST-maps can really be written to (a real write probe: permissions
+    say nothing for root or a read-only mount), as an absolute path."""
+    return validate.check_output_folder(folder, "ST-map")
 
 
 def write_exr(path: str, rgba_bottom_first: np.ndarray) -> None:
