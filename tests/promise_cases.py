@@ -270,6 +270,21 @@ def _npz(name: str, **arrays) -> Callable[[Path, Path], None]:
     return setup
 
 
+def _kept(*names: str, negative: str = "") -> Callable[[Path, Path], None]:
+    """A --prediction folder of a batch made by `_set`: a.npz (pinhole), b.npz (panorama); the
+    one named `negative` with its distances negated."""
+    def setup(d: Path, fx: Path) -> None:
+        (d / "preds").mkdir()
+        for name in names:
+            with np.load(fx / ("pin.npz" if name == "a" else "pano.npz")) as base:
+                data = {k: base[k] for k in base.files}
+            if name == negative:
+                data["distance"] = -data["distance"]
+            np.savez(d / "preds" / f"{name}.npz", **data)
+
+    return setup
+
+
 def _bomb(d: Path, fx: Path) -> None:
     """An .npz of a few hundred bytes whose arrays claim 100000×100000 pixels."""
     import io
@@ -1433,6 +1448,18 @@ def cases() -> list[Case]:
              needle="c.png: broken PNG image", quick=True))
     add(Case("batch of an empty folder", "message", "batch", ["{d}/set", *W, "-o", "{d}/r.blend"],
              setup=lambda d, fx: (d / "set").mkdir(), needle="no photos in this folder"))
+    # Built again from the folder --prediction kept (<photo name>.npz each), without the network.
+    add(Case("batch --from-prediction folder without one photo's file", "message", "batch",
+             ["{d}/set", "--from-prediction", "{d}/preds", "-o", "{d}/r.blend"],
+             setup=_both(_set, _kept("a")), needle="b.npz: no prediction for photo 2, b.png", quick=True))
+    add(Case("batch --prediction over its --from-prediction folder", "input = output", "batch",
+             ["{d}/set", "--from-prediction", "{d}/preds", "--prediction", "{d}/preds", "-o", "{d}/r.blend"],
+             setup=_both(_set, _kept("a", "b")),
+             needle="--prediction would overwrite the input (--from-prediction, photo 1)", quick=True))
+    add(Case("batch --from-prediction with a bad value in the second file", "late refusal", "batch",
+             ["{d}/set", "--from-prediction", "{d}/preds", "-o", "{d}/r.blend", "--ply", "{d}/plys"],
+             setup=_both(_set, _kept("a", "b", negative="b"), _old("r.blend", "plys/a.ply")),
+             needle="b.npz: key 'distance' has"))
     return out
 
 

@@ -137,3 +137,90 @@ def test_ply_folder_with_two_photos_writes_one_per_photo(tmp_path, weights):
     assert f"wrote {plys / 'beta.ply'}" in proc.stderr
     heads = [(plys / n).read_bytes()[:200] for n in ("alpha.ply", "beta.ply")]
     assert all(b"element vertex 1728" in h for h in heads)
+
+
+def test_a_batch_is_built_again_from_the_folder_its_predictions_were_kept_in(tmp_path, weights):
+    """--prediction FOLDER keeps <photo name>.npz for each photo; --from-prediction FOLDER builds
+    the batch again from them without the network: each collection and file exactly what a run
+    of that photo alone from its file makes, and the geometry that of the network run."""
+    import numpy as np
+    alpha, beta = _photos(tmp_path / "set")
+    preds, first, again = tmp_path / "preds", tmp_path / "first", tmp_path / "again"
+    for folder in (preds, first, again):
+        folder.mkdir()
+    proc = run_cli([alpha, beta, "-o", first / "set.blend", *weights, "--prediction", preds, "--ply", first],
+                   tmp_path / "tmp")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(os.listdir(preds)) == ["alpha.npz", "beta.npz"]
+    # A Python that does not exist: a rebuild never starts a worker.
+    nowhere = ["--python", str(tmp_path / "no" / "python")]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmp_path / "tmp"))
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "unik3d_blender", *map(str, args), *nowhere], cwd=ROOT,
+                              env=env, capture_output=True, text=True, timeout=600)
+    proc = cli(alpha, beta, "-o", again / "set.blend", "--from-prediction", preds, "--ply", again)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "network" not in proc.stderr and "built 2 photos: 'alpha', 'beta'" in proc.stderr
+    singles = {}
+    for photo in (alpha, beta):
+        alone = tmp_path / f"alone_{photo.stem}"
+        alone.mkdir()
+        # One photo takes its file, or the folder (where it finds <photo name>.npz).
+        kept = preds / f"{photo.stem}.npz" if photo == alpha else preds
+        proc = cli(photo, "-o", alone / "r.blend", "--from-prediction", kept, "--ply", alone / "r.ply")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        singles.update(_collections(alone / "r.blend"))
+        assert (again / f"{photo.stem}.ply").read_bytes() == (alone / "r.ply").read_bytes()
+    _assert_same(_collections(again / "set.blend"), singles)
+    # Against the network's own run: the same rigs and points (the fixture model's rays are unit
+    # only to 1e-2, and a file's points are made again from its rays and distances).
+    net, rebuilt = _collections(first / "set.blend"), _collections(again / "set.blend")
+    for coll in ("alpha", "beta"):
+        for name, obj in net[coll].items():
+            np.testing.assert_allclose(rebuilt[coll][name]["matrix"], obj["matrix"], atol=1e-6)
+            if "co" in obj:
+                scale = np.abs(obj["co"]).max()
+                np.testing.assert_allclose(rebuilt[coll][name]["co"], obj["co"], atol=0.01 * scale)
+
+
+def test_from_prediction_folder_refusals(tmp_path, weights):
+    """A photo without its file, a file where two photos need a folder, outputs onto the kept
+    predictions, a broken file behind a sound header: one line, exit 2, nothing written."""
+    import numpy as np
+    alpha, beta = _photos(tmp_path / "set")
+    preds, out = tmp_path / "preds", tmp_path / "out"
+    preds.mkdir()
+    out.mkdir()
+    proc = run_cli([alpha, beta, "-o", out / "made.blend", *weights, "--prediction", preds], tmp_path / "tmp")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    os.remove(out / "made.blend")
+    np.savez(preds / "bad.npz", rays=np.zeros((4, 4, 2), np.float32), distance=np.ones((4, 4), np.float32))
+    before = {out: [], preds: sorted(os.listdir(preds))}
+    blend = ["-o", out / "set.blend"]
+    gamma, = _photos(tmp_path / "more", ("gamma",))
+    bad_values = tmp_path / "badvalues"
+    bad_values.mkdir()
+    for name in ("alpha", "beta"):
+        with np.load(preds / f"{name}.npz") as data:
+            arrays = {k: data[k] for k in data.files}
+        if name == "beta":
+            arrays["distance"] = -arrays["distance"]
+        np.savez(bad_values / f"{name}.npz", **arrays)
+    before[bad_values] = sorted(os.listdir(bad_values))
+    for args, needle in (
+            ([alpha, gamma, "--from-prediction", preds],
+             f"{preds / 'gamma.npz'}: no prediction for photo 2, gamma.png"),
+            ([alpha, beta, "--from-prediction", preds / "alpha.npz"], "names the folder their predictions are in"),
+            ([alpha, beta, "--from-prediction", preds, "--prediction", preds],
+             "--prediction would overwrite the input (--from-prediction, photo 1)"),
+            ([tmp_path / "more", "--from-prediction", preds], f"{preds / 'gamma.npz'}: no prediction for photo 1"),
+            ([alpha, beta, "--from-prediction", bad_values], f"{bad_values / 'beta.npz'}: key 'distance' has")):
+        proc = run_cli([*args, *blend], tmp_path / "tmp")
+        _refused(proc, out, preds, bad_values, before=before, needle=needle)
+        assert "photo 1/" not in proc.stderr     # refused before any photo was built
+    (preds / "beta.npz").rename(preds / "beta.kept")
+    (preds / "bad.npz").rename(preds / "beta.npz")
+    proc = run_cli([alpha, beta, "--from-prediction", preds, *blend], tmp_path / "tmp")
+    _refused(proc, out, before={out: []}, needle="key 'rays' has shape (4, 4, 2), expected H×W×3")
+    assert "photo 1/" not in proc.stderr

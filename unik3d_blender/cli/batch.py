@@ -16,8 +16,11 @@ The extra outputs of the image command (its `EXTRAS` table), with several photos
 * --stmap names a folder already: every camera's maps go there, named by the camera.
 * --export-camera and --export-scene take their format from the file's ending, so they name
   one file: refused with several photos. --movie-clip makes one clip per photo.
-* --from-prediction names one photo's prediction: refused with several photos. --camera is
-  the known camera of every photo.
+* --from-prediction names the folder the photos' predictions are in, one `<photo
+  name>.npz` each, as --prediction FOLDER keeps them: the batch is then built again without
+  the network (every file checked before any work, each loaded again when its photo's turn
+  comes, so that no more than two are in memory). A file is refused with several photos.
+  --camera is the known camera of every photo.
 
 Every photo is checked before any work: it exists, and its header is what its ending or its
 first bytes claim (`pipeline/image_header.py`); a photo whose pixels turn out broken later stops
@@ -38,6 +41,7 @@ from typing import Any, Iterator, Sequence
 
 from ..errors import AddonError
 from ..pipeline import photos
+from ..pipeline.prediction_file import load_prediction_file
 from . import exits, image
 from .common import Progress
 from .extras import Staging, check_folder, check_needs, check_not_inputs, check_path, requested, write_all
@@ -75,7 +79,41 @@ def _photo_paths(items: Sequence[str], say) -> list[str]:
     return out
 
 
-def _targets(args: argparse.Namespace, options, paths: list[str], names: list[str]) -> tuple[dict, dict]:
+def _kept_predictions(value: str | None, paths: list[str], names: list[str]) -> list[str] | None:
+    """With --from-prediction FOLDER, each photo's `<FOLDER>/<photo name>.npz`, each file's
+    header checked (None without a folder: no option, or one photo's file)."""
+    if not value:
+        return None
+    folder = os.path.abspath(os.path.expanduser(value))
+    if not os.path.isdir(folder):
+        if len(paths) > 1:
+            raise AddonError(f"{folder}: --from-prediction with {len(paths)} photos names the folder "
+                             "their predictions are in (<folder>/<photo name>.npz, as --prediction "
+                             "FOLDER keeps them), not a file")
+        return None
+    files = []
+    for i, (photo, name) in enumerate(zip(paths, names)):
+        path = os.path.join(folder, name + ".npz")
+        if not os.path.isfile(path):
+            raise AddonError(f"{path}: no prediction for photo {i + 1}, {os.path.basename(photo)} "
+                             f"(--from-prediction FOLDER holds <photo name>.npz for each photo)")
+        files.append(path)
+    return files
+
+
+def _load_kept(path: str, photo: str, keep: str | None):
+    """One photo's kept prediction, loaded when its turn comes, with the photo's pixels (and a
+    copy staged for --prediction when asked)."""
+    from ..pipeline.prediction_file import attach_image
+    pred = load_prediction_file(path)
+    attach_image(pred, photo)
+    if keep is not None:
+        pred.save(keep)
+    return pred
+
+
+def _targets(args: argparse.Namespace, options, paths: list[str], names: list[str],
+             kept: list[str] | None = None) -> tuple[dict, dict]:
     """({key: absolute target}, {key: the option that names it}): "output" for the .blend, the
     folder extras by their dest, a per-photo file `<dest>:<index>`."""
     count = len(paths)
@@ -110,6 +148,10 @@ def _targets(args: argparse.Namespace, options, paths: list[str], names: list[st
     inputs: dict[str, Any] = {f"photo {i + 1}, {os.path.basename(p)}": p for i, p in enumerate(paths)}
     weights = options.weights if options.weights and os.path.isfile(options.weights) else None
     inputs.update({"--camera": args.camera, "--weights": weights, "--python": args.python})
+    if kept is not None:
+        inputs.update({f"--from-prediction, photo {i + 1}": p for i, p in enumerate(kept)})
+    elif args.from_prediction:
+        inputs["--from-prediction"] = os.path.abspath(os.path.expanduser(args.from_prediction))
     check_not_inputs(targets, labels, inputs)
     return targets, labels
 
@@ -142,20 +184,27 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     paths = _photo_paths(args.image, progress.say)
     count = len(paths)
     names = photos.unique_names(photos.photo_stem(p) for p in paths)
-    if args.from_prediction and count > 1:
-        raise AddonError(f"--from-prediction names one photo's prediction, not {count} photos'")
+    kept = _kept_predictions(args.from_prediction, paths, names)
     camera = validate.load_camera_json(args.camera) if args.camera else None
     options = image.make_options(args)
     if args.passes_half and not args.passes:
         raise AddonError("--passes-half needs --passes OUT.exr")
-    targets, _ = _targets(args, options, paths, names)
-    from_prediction = image.late_input_checks(args, options, targets.get("export_scene:0"))
+    targets, _ = _targets(args, options, paths, names, kept)
+    for path in kept or ():
+        # Each file read whole now, one at a time and let go, so that a bad value anywhere is
+        # refused before any work; it is read again when its photo's turn comes.
+        pred = load_prediction_file(path)
+        options.check_image_size(pred.height, pred.width)
+        del pred
+    from_prediction = image.late_input_checks(args, options, targets.get("export_scene:0"),
+                                              None if kept is not None else paths[0])
 
     bpy = image.start_checked_blender(args, options, targets.get("export_scene:0"))
     from ..pipeline.batch import BatchJob
     from ..worker import client
     scene = bpy.context.scene
-    python = options.python or (None if from_prediction is not None else client.default_python(options.runtime_dir))
+    rebuild = from_prediction is not None or kept is not None
+    python = options.python or (None if rebuild else client.default_python(options.runtime_dir))
     staging = Staging(targets, folders={e.dest for e in image.EXTRAS if e.kind == "folder"})
     labels = [f"photo {i + 1}/{count} {os.path.basename(p)}: " for i, p in enumerate(paths)]
     ray_map_dir = tempfile.mkdtemp(prefix="unik3d_rays_")   # as image.py: this run's own, packed
@@ -166,8 +215,14 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             if "prediction:0" in staging.tmp:
                 from_prediction.save(staging.tmp["prediction:0"])
         per_photo = [{"passes": staging.tmp.get(f"passes:{i}"),
-                      "keep_prediction": None if from_prediction is not None else staging.tmp.get(f"prediction:{i}")}
+                      "keep_prediction": None if rebuild else staging.tmp.get(f"prediction:{i}")}
                      for i in range(count)]
+        predictions = None
+        if from_prediction is not None:
+            predictions = [from_prediction]
+        elif kept is not None:
+            predictions = [functools.partial(_load_kept, kept[i], paths[i], staging.tmp.get(f"prediction:{i}"))
+                           for i in range(count)]
         built: list = []
 
         def write_photo(i: int, one) -> None:
@@ -183,7 +238,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
             built.append(one)
 
         batch = BatchJob(paths, camera=camera, scene=scene, photo_options=per_photo,
-                         predictions=[from_prediction] if from_prediction is not None else None,
+                         predictions=predictions,
                          check=image.prediction_checks(args, options), on_built=write_photo,
                          photo_progress=lambda i, stage, fraction: progress(stage, fraction, labels[i]),
                          options=ReconstructOptions.make(options, python=python, ray_map_dir=ray_map_dir))

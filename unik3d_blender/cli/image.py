@@ -152,9 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--points-step", type=number, default=None,
                    help="one point every N pixels (default: the finest step under 1.1 M points)")
     p.add_argument("--max-stretch", type=number, default=None, help="depth-jump threshold (default 10)")
-    p.add_argument("--from-prediction", default=None, metavar="P.npz",
+    p.add_argument("--from-prediction", default=None, metavar="P.npz|FOLDER",
                    help="build from this prediction file instead of running the network (keys: rays "
-                        "H×W×3 unit OpenCV, distance H×W metres; optional confidence, image)")
+                        "H×W×3 unit OpenCV, distance H×W metres; optional confidence, image); a "
+                        "folder holds <photo name>.npz for each photo, as --prediction FOLDER keeps them")
     p.add_argument("--align", default="level", metavar="|".join(choices.values(choices.ALIGN)),
                    help="floor: stand the rig on the floor found in the prediction (world Z = 0, camera "
                         "at its height); auto: floor when one is found, else level (default level)")
@@ -188,8 +189,20 @@ def summary(made) -> str:
 def _inputs(args: argparse.Namespace, image: str, options) -> dict[str, str | None]:
     """Every file this run reads, by the option that names it (no output may be one of them)."""
     weights = options.weights if options.weights and os.path.isfile(options.weights) else None
-    return {"the image": image, "--from-prediction": args.from_prediction, "--camera": args.camera,
+    return {"the image": image, "--from-prediction": prediction_path(args, image), "--camera": args.camera,
             "--weights": weights, "--python": args.python}
+
+
+def prediction_path(args: argparse.Namespace, image: str) -> str | None:
+    """The --from-prediction file: as given, or, for a folder (where a batch's --prediction
+    FOLDER kept its files), the photo's own `<folder>/<photo name>.npz`."""
+    if not args.from_prediction:
+        return None
+    path = os.path.abspath(os.path.expanduser(args.from_prediction))
+    if os.path.isdir(path):
+        from ..pipeline.photos import photo_stem
+        path = os.path.join(path, photo_stem(image) + ".npz")
+    return path
 
 
 def prediction_checks(args: argparse.Namespace, options) -> Callable[[Any], None]:
@@ -216,16 +229,17 @@ def make_options(args: argparse.Namespace):
         up_axis=args.up_axis or "Z")
 
 
-def late_input_checks(args: argparse.Namespace, options, scene_target: str | None):
+def late_input_checks(args: argparse.Namespace, options, scene_target: str | None, photo: str | None):
     """The checks after the targets' and before Blender's: the scene export's target (its
-    format and up axis), the --from-prediction file (returned, loaded, or None)."""
+    format and up axis), `photo`'s --from-prediction file (returned, loaded, or None; None
+    for no `photo`: a batch from a folder loads each photo's own when its turn comes)."""
     if scene_target is not None:
         from ..handoff.scene import check_target as check_scene
         check_scene(scene_target, args.up_axis)
-    if not args.from_prediction:
+    if not args.from_prediction or photo is None:
         return None
     from ..pipeline.prediction_file import load_prediction_file
-    from_prediction = load_prediction_file(args.from_prediction)
+    from_prediction = load_prediction_file(prediction_path(args, photo))
     options.check_image_size(from_prediction.height, from_prediction.width)
     return from_prediction
 
@@ -254,7 +268,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
         raise AddonError("--passes-half needs --passes OUT.exr")
     targets = check_targets(args, EXTRAS, options.outputs, _inputs(args, image, options),
                             {"output": check_path(args.output, "output", (".blend",))})
-    from_prediction = late_input_checks(args, options, targets.get("export_scene"))
+    from_prediction = late_input_checks(args, options, targets.get("export_scene"), image)
     progress = Progress(args.quiet)
 
     bpy = start_checked_blender(args, options, targets.get("export_scene"))

@@ -92,19 +92,20 @@ def _x_extent(made: Reconstruction) -> tuple[float, float]:
 
 
 class BatchJob:
-    """Several reconstructions, one after another. Construct (checks everything it can, touches
-    nothing), then `run()` or `start()` + `poll()` until it is no longer "running"; the photos'
-    results are in `result` (a `BatchResult`). Per photo, `predictions` gives one to build from
-    (no network), with `load_replies` the worker's load reply it was made with (so the rig
-    records the weights, precision and demo model as when it was predicted), `keep` a file
-    to keep a new prediction in, and `photo_options` option fields of that photo's own (a
-    passes file, say); `replies` holds each photo's load reply once made. `check(prediction)`:
-    the caller's refusals, run on each photo's prediction before it is built (as for
-    `reconstruct_image`). `photo_progress(index, stage, fraction)`, when given, replaces
-    `progress` with a call that says which photo it is about (a photo is built while the next
-    one is predicted). `on_built(index, made)`: called as each photo is built, where a run of
-    its own leaves it (before it is moved along the row), to write files of it; an AddonError
-    from it stops the batch (`run()` then takes back all it built)."""
+    """Several reconstructions, one after another. Construct (checks everything it can, touches nothing),
+    then `run()` or `start()` + `poll()` until it is no longer "running"; the photos' results are
+    in `result` (a `BatchResult`). Per photo, `predictions` gives one to build from (no network):
+    a `Prediction`, its file, or a function that returns it, called when that photo's turn comes
+    (so that a batch from files holds no more than two in memory); with `load_replies` the
+    worker's load reply it was made with (so the rig records the weights, precision and demo model
+    as when it was predicted), `keep` a file to keep a new prediction in, and `photo_options`
+    option fields of that photo's own (a passes file, say); `replies` holds each photo's load
+    reply once made. `check(prediction)`: the caller's refusals, run on each photo's prediction
+    before it is built (as for `reconstruct_image`). `photo_progress(index, stage, fraction)`,
+    when given, replaces `progress` with a call that says which photo it is about (a photo is
+    built while the next one is predicted). `on_built(index, made)`: called as each photo is
+    built, where a run of its own leaves it (before it is moved along the row), to write files of
+    it; an AddonError from it stops the batch (`run()` then takes back all it built)."""
 
     def __init__(self, images: Sequence[Any], *, camera: Any = None, scene: bpy.types.Scene | None = None,
                  progress: Progress | None = None, on_photo: OnPhoto | None = None,
@@ -200,8 +201,11 @@ class BatchJob:
         self.index = i
         self.on_photo(i, self.count, photo_label(self.images[i]))
         progress = self.progress if self.photo_progress is None else functools.partial(self.photo_progress, i)
+        prediction = self.predictions[i]
+        if callable(prediction):
+            prediction = prediction()
         job = ReconstructJob(self.images[i], camera=self.camera, scene=self.scene, progress=progress,
-                             prediction=self.predictions[i], options=opts, check=self.check)
+                             prediction=prediction, options=opts, check=self.check)
         if job.prediction is not None and self.replies[i] is not None:
             job.load_reply = dict(self.replies[i])
         return job
