@@ -8,8 +8,6 @@ the .blend files are then opened here with the bpy module and compared collectio
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,17 +15,9 @@ import pytest
 pytest.importorskip("bpy")
 pytest.importorskip("torch")
 
+from tests.cli_run import run_cli  # noqa: E402
 from tests.test_batch import _assert_same, _describe, _photos, _unreadable  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_cli(args: list, tmp: Path) -> subprocess.CompletedProcess:
-    tmp.mkdir(exist_ok=True)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmp))
-    env.pop("UNIK3D_DEBUG", None)
-    return subprocess.run([sys.executable, "-m", "unik3d_blender", *map(str, args), "--python", sys.executable],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
 
 
 def _collections(path: Path) -> dict:
@@ -152,13 +142,9 @@ def test_a_batch_is_built_again_from_the_folder_its_predictions_were_kept_in(tmp
                    tmp_path / "tmp")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert sorted(os.listdir(preds)) == ["alpha.npz", "beta.npz"]
-    # A Python that does not exist: a rebuild never starts a worker.
-    nowhere = ["--python", str(tmp_path / "no" / "python")]
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmp_path / "tmp"))
-
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "unik3d_blender", *map(str, args), *nowhere], cwd=ROOT,
-                              env=env, capture_output=True, text=True, timeout=600)
+        # A Python that does not exist: a rebuild never starts a worker.
+        return run_cli(list(args), tmp_path / "tmp", python=tmp_path / "no" / "python")
     proc = cli(alpha, beta, "-o", again / "set.blend", "--from-prediction", preds, "--ply", again)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "network" not in proc.stderr and "built 2 photos: 'alpha', 'beta'" in proc.stderr

@@ -4,9 +4,7 @@ leaves anything in the temporary folder (no Blender backup of a temporary .blend
 files)."""
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,15 +13,12 @@ import pytest
 pytest.importorskip("bpy")
 pytest.importorskip("torch")
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.cli_run import run_cli  # noqa: E402
+
 
 
 def run(args: list, tmp: Path) -> subprocess.CompletedProcess:
-    tmp.mkdir(exist_ok=True)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), TMPDIR=str(tmp))
-    env.pop("UNIK3D_DEBUG", None)
-    proc = subprocess.run([sys.executable, "-m", "unik3d_blender", *map(str, args), "--python", sys.executable],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    proc = run_cli(args, tmp)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 

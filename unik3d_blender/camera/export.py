@@ -9,11 +9,11 @@ A parametric camera only: the exact OSL rig has no equivalent in these formats.
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import TYPE_CHECKING
 
 from .. import validate
 from ..errors import AddonError
+from ..files import write_replacing
 
 if TYPE_CHECKING:
     import bpy
@@ -72,19 +72,7 @@ def export_camera(obj: bpy.types.Object, path: str | os.PathLike, *, scene: bpy.
     before_sel = [o for o in view_layer.objects if o.select_get()]
     before_active = view_layer.objects.active
     start, end, animated = _frame_range(obj, scene)
-    # Into a scratch name beside the target, renamed at the end: an exporter that fails halfway
-    # leaves nothing that looks like a finished file.
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".unik3d_cam_", suffix=os.path.splitext(path)[1],
-                                   dir=os.path.dirname(path))
-        os.close(fd)
-    except OSError as exc:
-        raise AddonError(f"{path}: cannot write the camera export there ({exc.strerror or exc})") from None
-    try:
-        for o in before_sel:
-            o.select_set(False)
-        obj.select_set(True)
-        view_layer.objects.active = obj
+    def write(tmp: str) -> None:
         if kind == "fbx":
             result = bpy.ops.export_scene.fbx(filepath=tmp, use_selection=True, object_types={'CAMERA'},
                                               bake_anim=animated, bake_anim_use_all_actions=False,
@@ -97,14 +85,20 @@ def export_camera(obj: bpy.types.Object, path: str | os.PathLike, *, scene: bpy.
         else:
             result = bpy.ops.wm.usd_export(filepath=tmp, selected_objects_only=True,
                                            export_animation=animated, export_materials=False)
-        if "FINISHED" not in result or not os.path.getsize(tmp):
+        if "FINISHED" not in result or not os.path.isfile(tmp) or not os.path.getsize(tmp):
             raise AddonError(f"{path}: Blender's {kind.upper()} exporter did not write the camera")
-        os.replace(tmp, path)
+
+    try:
+        for o in before_sel:
+            o.select_set(False)
+        obj.select_set(True)
+        view_layer.objects.active = obj
+        # The exporter writes beside the target, renamed only when it succeeded: one that fails
+        # halfway leaves nothing that looks like a finished file.
+        write_replacing(path, write, "the camera export", suffix=os.path.splitext(path)[1])
     except RuntimeError as exc:
         raise AddonError(f"{path}: camera export failed ({str(exc).strip().splitlines()[-1]})") from None
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
         obj.select_set(False)
         for o in before_sel:
             if o.name in view_layer.objects:
