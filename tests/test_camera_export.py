@@ -157,3 +157,23 @@ def test_cli_export_camera(bpy_fresh, gt_cases, tmp_path):
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
     assert "for the camera export does not exist" in bad.stderr
     assert not (tmp_path / "o2.blend").exists()
+
+
+@pytest.mark.parametrize("case, extra, needle", [
+    ("room_fisheye", [], "the photo's camera is FISHEYE_"),
+    ("room_pinhole", ["--exact-rig", "always"], "will use the exact OSL rig"),
+])
+def test_cli_refuses_a_camera_the_formats_cannot_carry_before_the_build(gt_cases, tmp_path, case, extra, needle):
+    """Known from the prediction (the fitted lens, the exact rig): one line, exit 2, before any
+    geometry is built, nothing written."""
+    from synth.writer import write_png
+    path, _ = gt_cases[case]
+    image = tmp_path / "plate.png"
+    write_png(image, np.load(path)["image"])
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-m", "unik3d_blender", str(image), "--from-prediction", str(path),
+                          *extra, "--export-camera", str(tmp_path / "cam.fbx"), "-o", str(tmp_path / "r.blend")],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and needle in lines[0], res.stderr[-2000:]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plate.png"]

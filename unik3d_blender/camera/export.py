@@ -39,6 +39,24 @@ def check_target(path: str | os.PathLike) -> str:
     return validate.check_output_file(path, "camera export")
 
 
+def check_prediction(pred, exact_rig: str = "AUTO") -> None:
+    """Before a build: refuse (one line) an export of a camera these formats cannot carry, decided
+    as the build decides (the fitted lens, and whether the exact rig takes over): the same
+    refusals as `export_camera`'s, known once the prediction is."""
+    from .osl_rig import planned_camera
+    kind, exact = planned_camera(pred.rays, exact_rig)
+    if exact:
+        raise AddonError("--export-camera: the photo's camera will use the exact OSL rig (its lens fits no "
+                         "parametric camera closely), which FBX, Alembic and USD cannot carry: add "
+                         "--exact-rig never to export the fitted camera")
+    if kind is not None:
+        from .stmap_files import NO_PINHOLE
+        what = "a panorama, which no pinhole can show" if kind in NO_PINHOLE else \
+            "a fisheye: undistort the plate with --stmap and export a pinhole camera"
+        raise AddonError(f"--export-camera: the photo's camera is {kind}; FBX, Alembic and USD carry pinhole "
+                         f"cameras only, and this one is {what}")
+
+
 def _frame_range(obj: bpy.types.Object, scene: bpy.types.Scene) -> tuple[int, int, bool]:
     """(start, end, animated): the scene's range when the camera or its data is keyed."""
     animated = any(getattr(idb, "animation_data", None) is not None and idb.animation_data.action is not None

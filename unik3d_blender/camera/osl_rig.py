@@ -50,6 +50,15 @@ def recommend_exact(fit: Any, threshold_deg: float = EXACT_THRESHOLD_DEG) -> boo
         not np.isfinite(fit.residual_deg) or fit.residual_deg > threshold_deg or fit.coverage < 1.0)
 
 
+def planned_camera(rays: Any, exact: str = "AUTO") -> tuple[str | None, bool]:
+    """What the build will make of a prediction's rays, decided as `setup_camera` decides: (the
+    fitted panorama type, None for a pinhole; whether the exact rig takes over). For refusals
+    that depend on the lens, before the build."""
+    fit = fit_camera(rays)
+    kind = fit.params.get("panorama_type") if fit.is_panorama else None
+    return kind, exact == "ALWAYS" or (exact == "AUTO" and recommend_exact(fit))
+
+
 def setup_camera(camera_data: Any, rays: Any, fit: CameraFit | None = None, *, exact: str = "AUTO",
                  threshold_deg: float = EXACT_THRESHOLD_DEG,
                  directory: str | os.PathLike | None = None, pack: bool = True,

@@ -22,11 +22,8 @@ def check_prediction(pred, exact_rig: str = "AUTO") -> None:
     """Before a build: refuse (one line) ST-maps for a prediction whose camera will be a
     panorama no pinhole can show, decided as the build decides (the fitted kind, and whether the
     exact rig takes over, whose ST-maps come from its rays)."""
-    from . import osl_rig
-    from .rays import fit_camera
-    fit = fit_camera(pred.rays)
-    kind = fit.params.get("panorama_type") if fit.is_panorama else None
-    exact = exact_rig == "ALWAYS" or (exact_rig == "AUTO" and osl_rig.recommend_exact(fit))
+    from .osl_rig import planned_camera
+    kind, exact = planned_camera(pred.rays, exact_rig)
     if kind in NO_PINHOLE and not exact:
         raise AddonError(f"--stmap: the photo's camera is a panorama ({kind}): no pinhole can show it, "
                          "no ST-maps written")

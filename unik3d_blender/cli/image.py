@@ -213,6 +213,9 @@ def prediction_checks(args: argparse.Namespace, options) -> Callable[[Any], None
         if args.stmap:
             from ..camera.stmap_files import check_prediction
             check_prediction(pred, options.exact_rig)
+        if args.export_camera:
+            from ..camera import export
+            export.check_prediction(pred, options.exact_rig)
 
     return check
 
