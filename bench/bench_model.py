@@ -17,7 +17,9 @@ now are printed, with the date, the CPU's flags and the load average while it ra
     python bench/bench_model.py [--pairs 7] [--weights model.safetensors] [--threads 2]
                                 [--kernels auto|torch|onednn-bf16]
 
-`--kernels torch` times fast mode with torch's own kernels (the AMX path), on any CPU.
+`--kernels torch` times fast mode with torch's own kernels (the AMX path), on any CPU. Where fast
+mode's fused attention kernel (model/fused_attention.py) runs, a third variant, fast with the
+blocked attention it replaces, is interleaved with the other two.
 """
 from __future__ import annotations
 
@@ -44,7 +46,8 @@ FLAGS = ("avx2", "avx512f", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16"
 FLOP_OPS = {"attention": ("_scaled_dot_product_flash_attention_for_cpu",),
             "linear": ("addmm", "mm"),
             "convolution": ("convolution",)}
-PROFILE_OPS = {"attention": ("aten::scaled_dot_product_attention", "unik3d::blocked_attention"),
+PROFILE_OPS = {"attention": ("aten::scaled_dot_product_attention", "unik3d::blocked_attention",
+                             "unik3d::fused_attention"),
                "linear": ("aten::linear", "aten::addmm", "aten::mm", "mkldnn::_linear_pointwise"),
                "convolution": ("aten::conv2d", "aten::convolution")}
 
@@ -153,19 +156,34 @@ def run(weights: str, pairs: int, threads: int, kernels: str = "auto") -> int:
         print(f"note: {plans['fast'].note}")
     image = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
 
+    # Where fast mode's fused attention kernel (model/fused_attention.py) runs, fast also runs
+    # without it (the blocked kernel over oneDNN), interleaved, to compare the two here.
+    from model import fused_attention
+    variants = {name: (plan, True) for name, plan in plans.items()}
+    fused = plans["fast"].kernels == "onednn-bf16" and fused_attention.available(64, 64)
+    if fused:
+        variants["fast, blocked attention"] = (plans["fast"], False)
+    elif plans["fast"].kernels == "onednn-bf16":
+        print(f"fused attention: not used ({fused_attention.unavailable_reason()})")
+
+    def use(name: str) -> None:
+        pred.precision_plan, compiled = variants[name]
+        fused_attention.set_enabled(compiled)
+
     first, rss = {}, {}
-    for name, plan in plans.items():
-        pred.precision_plan = plan
+    for name in variants:
+        use(name)
         t0 = time.perf_counter()
         out = pred.predict(image, resolution_level=9)
         first[name] = time.perf_counter() - t0
         rss[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
     net = "x".join(str(int(v)) for v in out["net_hw"])
 
-    times: dict[str, list[float]] = {"exact": [], "fast": []}
+    times: dict[str, list[float]] = {name: [] for name in variants}
     for i in range(pairs):
-        for name in (("exact", "fast") if i % 2 == 0 else ("fast", "exact")):
-            pred.precision_plan = plans[name]
+        order = list(variants) if i % 2 == 0 else list(reversed(variants))
+        for name in order:
+            use(name)
             t0 = time.perf_counter()
             pred.predict(image, resolution_level=9)
             times[name].append(time.perf_counter() - t0)
@@ -173,23 +191,26 @@ def run(weights: str, pairs: int, threads: int, kernels: str = "auto") -> int:
     rates["float32"].append(gemm_gflops("float32"))
     rates["bfloat16"].append(gemm_gflops("bfloat16"))
 
-    pred.precision_plan = plans["exact"]
+    use("exact")
     work = work_gflop(pred, image)
     spent = {}
-    for name, plan in plans.items():
-        pred.precision_plan = plan
+    for name in variants:
+        use(name)
         spent[name] = profile_seconds(pred, image)
+    fused_attention.set_enabled(True)
     load.append(os.getloadavg()[0])
     fp32, bf16 = max(rates["float32"]), max(rates["bfloat16"])
+    if fused:
+        print(f"fused attention: compiled in {fused_attention.compile_seconds():.2f} s in all "
+              "(llvmlite, once a process per head size)")
 
-    ratio = np.array(times["fast"]) / np.array(times["exact"])
     print(f"\nViT-S 640x480, level 9 (net {net}); model load {load_s:.2f} s; load average "
           f"{min(load):.1f}-{max(load):.1f} on {os.cpu_count()} CPUs (above ~0.3 other work shared the cores)")
     print(f"GEMM 2048x2048 here: fp32 {fp32:.0f} GFLOP/s, bf16 {bf16:.0f} GFLOP/s ({bf16 / fp32:.1f}x; "
           f"best of 5, before and after the pairs: fp32 {', '.join(f'{r:.0f}' for r in rates['float32'])}, "
           f"bf16 {', '.join(f'{r:.0f}' for r in rates['bfloat16'])})")
     print(f"fast runs as {plans['fast'].effective}, kernels '{plans['fast'].kernels}'")
-    for name in plans:
+    for name in variants:
         runs = ", ".join(f"{t:.2f}" for t in times[name])
         print(f"\n{name}: wall median {np.median(times[name]):.3f} s, best {min(times[name]):.3f} s "
               f"({len(times[name])} runs: {runs})")
@@ -209,9 +230,14 @@ def run(weights: str, pairs: int, threads: int, kernels: str = "auto") -> int:
                       f"softmax {s.get('attention softmax', 0.0):.2f} s")
         rest = s["profiled wall"] - sum(s.get(k, 0.0) for k in ("attention", "linear", "convolution"))
         print(f"    everything else {rest:.2f} s")
-    print(f"\nfast / exact: {np.median(ratio):.3f} (median of {pairs} pairs; range "
-          f"{ratio.min():.2f}-{ratio.max():.2f}); medians {np.median(times['fast']):.3f} / "
-          f"{np.median(times['exact']):.3f} s = {np.median(times['fast']) / np.median(times['exact']):.3f}")
+    print()
+    for name in variants:
+        if name == "exact":
+            continue
+        ratio = np.array(times[name]) / np.array(times["exact"])
+        print(f"{name} / exact: {np.median(ratio):.3f} (median of {pairs} pairs; range "
+              f"{ratio.min():.2f}-{ratio.max():.2f}); medians {np.median(times[name]):.3f} / "
+              f"{np.median(times['exact']):.3f} s = {np.median(times[name]) / np.median(times['exact']):.3f}")
     print(f"work {work['total']:.0f} GFLOP a predict ("
           + ", ".join(f"{k} {v:.0f}" for k, v in sorted(work.items(), key=lambda kv: -kv[1])
                       if k != "total" and v >= 0.5) + ")")

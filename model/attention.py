@@ -2,7 +2,10 @@
 
 By default this is torch's `scaled_dot_product_attention` (exact mode always uses it). Inside
 `kernels.onednn_bf16()` (fast mode on a CPU whose bf16 arithmetic is AVX512-BF16, see
-model/precision.py), bf16 CPU inputs take `blocked_attention` instead: torch's CPU flash kernel
+model/precision.py), bf16 CPU inputs take the fused kernel compiled for this CPU
+(model/fused_attention.py: scores, softmax and the product with the values in one pass over the
+keys) where llvmlite is installed and the call is large enough to repay compiling it, and
+`blocked_attention` otherwise: torch's CPU flash kernel
 multiplies its small bf16 tiles much more slowly than oneDNN's batched bf16 matmul does on such a
 CPU (on the 2-core AVX512-BF16 EPYC this was measured on it was slower in bf16 than in fp32),
 so the scores are formed a block of queries at a time by `baddbmm` / `bmm`, which go through
@@ -16,6 +19,7 @@ import math
 import torch
 import torch.nn.functional as F
 
+from . import fused_attention
 from .kernels import onednn_bf16_on
 
 # Score elements (heads x queries x keys) per block: 2^22 bf16 values (8 MiB, a quarter of the
@@ -35,6 +39,9 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     b, h, n, _ = q.shape
     if (onednn_bf16_on() and q.device.type == "cpu" and q.dtype == k.dtype == v.dtype == torch.bfloat16
             and n and k.shape[-2]):
+        if fused_attention.suits(q, k, v):
+            with torch.profiler.record_function(fused_attention.LABEL):
+                return fused_attention.attend(q, k, v)
         with torch.profiler.record_function(BLOCKED_LABEL):
             return blocked_attention(q, k, v)
     return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, h * v.shape[-1])

@@ -222,16 +222,28 @@ def held_out_samples(tmp_path_factory):
     return [data[k]["image"] for k in range(len(data))]
 
 
-@pytest.mark.parametrize("feature", ["AVX512-BF16", "AMX-BF16"])
-def test_fast_on_the_demo_model_stays_within_the_error_bounds(held_out_samples, feature):
-    # Both CPU kinds' fast paths (blocked bf16 attention without AMX, torch's flash kernel with
-    # it), wherever this runs: a CPU without native bf16 emulates the same rounding.
+@pytest.mark.parametrize("feature, fused", [("AVX512-BF16", True), ("AVX512-BF16", False),
+                                            ("AMX-BF16", False)])
+def test_fast_on_the_demo_model_stays_within_the_error_bounds(held_out_samples, feature, fused, monkeypatch):
+    # Every fast path a CPU takes: without AMX, the fused attention kernel compiled for an
+    # AVX512-BF16 CPU (model/fused_attention.py) or, where it cannot run, the blocked bf16
+    # attention over oneDNN; with AMX, torch's flash kernel. A CPU without native bf16 emulates
+    # the rounding of the last two; the fused kernel needs the real instructions.
+    from model import fused_attention
+    if fused and not fused_attention.available(64, 64):
+        pytest.skip(f"the fused kernel does not run here: {fused_attention.unavailable_reason()}")
+    monkeypatch.setattr(fused_attention, "_enabled", fused)
+    monkeypatch.setattr(fused_attention, "MIN_MACS", 0)     # these small images take it too
     pred = model.load(None)
     torch.set_num_threads(2)
     exact = [pred.predict(image) for image in held_out_samples]
     pred.precision_plan = P.plan(CPU, "fast", cpu_bf16=lambda: feature)
     assert pred.precision_plan.kernels == ("onednn-bf16" if feature == "AVX512-BF16" else "torch")
+    calls = []
+    real = fused_attention.attend
+    monkeypatch.setattr(fused_attention, "attend", lambda *a: calls.append(1) or real(*a))
     fast = [pred.predict(image) for image in held_out_samples]
+    assert bool(calls) == fused
     angles, rel = [], []
     for f, e in zip(fast, exact):
         a, b = f["rays"], e["rays"]
@@ -239,8 +251,9 @@ def test_fast_on_the_demo_model_stays_within_the_error_bounds(held_out_samples, 
         angles.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).ravel())
         rel.append((np.abs(f["distance"] - e["distance"]) / e["distance"]).ravel())
     angles, rel = np.concatenate(angles), np.concatenate(rel)
-    # The bounds fast mode is held to (README, Benchmarks); measured on these 8 images: ray mean
-    # 0.023 / 0.003 deg, p99 0.11 / 0.03 deg, distance median 0.12 % / 0.10 % (blocked / flash).
+    # The bounds fast mode is held to (README, Benchmarks); measured on these 8 images (fused /
+    # blocked / flash): ray mean 0.008 / 0.023 / 0.005 deg, p99 0.034 / 0.099 / 0.028 deg,
+    # distance median 0.10 / 0.11 / 0.10 %.
     assert angles.mean() <= 0.1 and np.percentile(angles, 99) <= 0.3, (angles.mean(), np.percentile(angles, 99))
     assert np.median(rel) <= 0.003, np.median(rel)
     assert angles.mean() > 1e-4 and np.median(rel) > 1e-5     # bf16 really ran

@@ -130,7 +130,7 @@ def test_the_mirror_comes_from_the_environment(monkeypatch) -> None:
 def test_one_pin_file_with_exact_pins_of_what_the_worker_needs() -> None:
     found = {p.key: p.version for p in pins.read_pins()}
     assert found == {"torch": "2.13.0", "numpy": "1.26.4", "pillow": "13.0.0", "safetensors": "0.8.0",
-                     "huggingface-hub": "2.7.0", "av": "18.1.1"}
+                     "huggingface-hub": "2.7.0", "av": "18.1.1", "llvmlite": "0.50.0"}
     assert pins.torch_version(pins.read_pins()) == "2.13.0"
     # The same file ships inside the add-on package (the extension zip) that installs from it.
     assert pins.REQUIREMENTS.parent == Path(pins.__file__).parent
