@@ -106,6 +106,27 @@ define internal {_F} @exp2v({_F} %t) alwaysinline {{
 """
 
 
+def _counted_loop(counter: str, bound: str, phis: str, body: list[str], after: list[str]) -> str:
+    """The rest of a function from its entry block on: %counter from 0 while below `bound`, with
+    `phis` (accumulators entering as zero from %entry, updated in %body), then `after`."""
+    nl = "\n"
+    return f"""  br label %loop
+loop:
+  %{counter} = phi i64 [0, %entry], [%{counter}1, %body]
+{phis}
+  %more = icmp ult i64 %{counter}, {bound}
+  br i1 %more, label %body, label %done
+body:
+{nl.join(body)}
+  %{counter}1 = add i64 %{counter}, 1
+  br label %loop
+done:
+{nl.join(after)}
+  ret void
+}}
+"""
+
+
 def _scores_ir(d: int) -> str:
     """s_tile(q, kp, mpad, j, sbuf): scores of the tile's ROWS queries with keys j..j+31."""
     acc = [(r, c) for r in range(ROWS) for c in range(2)]
@@ -134,25 +155,8 @@ def _scores_ir(d: int) -> str:
                   f"  %s{r}_1 = getelementptr float, ptr %s{r}_0, i64 16",
                   f"  store {_F} %a{r}_0, ptr %s{r}_0, align 4",
                   f"  store {_F} %a{r}_1, ptr %s{r}_1, align 4"]
-    nl = "\n"
-    return f"""
-define internal void @s_tile(ptr %q, ptr %kp, i64 %mpad, i64 %j, ptr %sbuf) alwaysinline {{
-entry:
-  br label %loop
-loop:
-  %p = phi i64 [0, %entry], [%p1, %body]
-{phis}
-  %more = icmp ult i64 %p, {d // 2}
-  br i1 %more, label %body, label %done
-body:
-{nl.join(body)}
-  %p1 = add i64 %p, 1
-  br label %loop
-done:
-{nl.join(store)}
-  ret void
-}}
-"""
+    return ("\ndefine internal void @s_tile(ptr %q, ptr %kp, i64 %mpad, i64 %j, ptr %sbuf) alwaysinline {\n"
+            "entry:\n" + _counted_loop("p", str(d // 2), phis, body, store))
 
 
 def _softmax_ir() -> str:
@@ -289,28 +293,9 @@ def _values_ir(dv: int) -> tuple[str, int]:
                     f"  %oc{g}_{c} = add i64 %oo{g}, {16 * c}",
                     f"  %op{g}_{c} = getelementptr bfloat, ptr %o, i64 %oc{g}_{c}",
                     f"  store <16 x bfloat> %yb{g}_{c}, ptr %op{g}_{c}, align 2"]
-    nl = "\n"
-    ir = f"""
-define internal void @pv_group(ptr %pbuf, ptr %vp, i64 %mpad, ptr %o, i64 %ostride, ptr %sums, i64 %r0) alwaysinline {{
-entry:
-  %pairs = lshr i64 %mpad, 1
-{nl.join(starts)}
-  br label %loop
-loop:
-  %kp = phi i64 [0, %entry], [%kp1, %body]
-{phis}
-  %more = icmp ult i64 %kp, %pairs
-  br i1 %more, label %body, label %done
-body:
-{nl.join(body)}
-  %kp1 = add i64 %kp, 1
-  br label %loop
-done:
-{nl.join(out)}
-  ret void
-}}
-"""
-    return ir, group
+    head = ("\ndefine internal void @pv_group(ptr %pbuf, ptr %vp, i64 %mpad, ptr %o, i64 %ostride, "
+            "ptr %sums, i64 %r0) alwaysinline {\nentry:\n  %pairs = lshr i64 %mpad, 1\n")
+    return head + "\n".join(starts) + "\n" + _counted_loop("kp", "%pairs", phis, body, out), group
 
 
 def _pack_ir(name: str, width: int, target: list[str]) -> str:
