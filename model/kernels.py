@@ -1,6 +1,8 @@
 """Which CPU kernels a bf16 fast-mode run uses: torch's own (SDPA, autocast linear layers), or,
-inside `onednn_bf16()`, the ones built here on oneDNN's bf16 matrix multiplies: blocked attention
-(model/attention.py) and linear layers with prepacked bf16 weights (model/packed.py).
+inside `onednn_bf16()`, the ones built here for an AVX512-BF16 CPU: attention fused into one
+kernel compiled for it (model/fused_attention.py; without llvmlite, blocked over oneDNN's bf16
+matrix multiplies, model/attention.py) and linear layers with prepacked bf16 weights
+(model/packed.py).
 model/precision.py decides, by CPU feature, and enters this context with its autocast."""
 from __future__ import annotations
 
