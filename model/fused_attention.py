@@ -423,7 +423,7 @@ _PACK = ctypes.CFUNCTYPE(None, ctypes.c_void_p, *[ctypes.c_int64] * 4, ctypes.c_
 _lock = threading.Lock()
 _llvm: dict = {}            # "binding" (llvmlite.binding) once set up, or "why" it cannot be
 _kernels: dict = {}         # (d, dv) -> (attend, pack_q, pack_k, pack_v, engine) or None
-_seconds = {"compile": 0.0}
+_compile_seconds = 0.0
 _enabled = True
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
@@ -463,6 +463,7 @@ def _machine():
 
 
 def _compile(d: int, dv: int):
+    global _compile_seconds
     t0 = time.perf_counter()
     machine = _machine()
     if machine is None:
@@ -481,7 +482,7 @@ def _compile(d: int, dv: int):
         _llvm["why"] = f"the kernel did not compile with this llvmlite ({type(exc).__name__}: {exc})"
         return None
     finally:
-        _seconds["compile"] += time.perf_counter() - t0
+        _compile_seconds += time.perf_counter() - t0
 
 
 def available(d: int, dv: int) -> bool:
@@ -513,7 +514,7 @@ def unavailable_reason() -> str:
 
 def compile_seconds() -> float:
     """Time spent setting up LLVM and compiling kernels in this process so far."""
-    return _seconds["compile"]
+    return _compile_seconds
 
 
 def set_enabled(enabled: bool) -> None:

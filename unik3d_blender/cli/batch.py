@@ -41,7 +41,7 @@ from typing import Any, Iterator, Sequence
 
 from ..errors import AddonError
 from ..pipeline import photos
-from ..pipeline.prediction_file import load_prediction_file
+from ..pipeline.prediction_file import attach_image, load_prediction_file
 from . import exits, image
 from .common import Progress
 from .extras import Staging, check_folder, check_needs, check_not_inputs, check_path, requested, write_all
@@ -101,15 +101,17 @@ def _kept_predictions(value: str | None, paths: list[str], names: list[str]) -> 
     return files
 
 
-def _load_kept(path: str, photo: str, keep: str | None):
-    """One photo's kept prediction, loaded when its turn comes, with the photo's pixels (and a
-    copy staged for --prediction when asked)."""
-    from ..pipeline.prediction_file import attach_image
-    pred = load_prediction_file(path)
+def _with_photo(pred, photo: str, keep: str | None):
+    """A kept prediction given its photo's pixels, and staged for --prediction when asked."""
     attach_image(pred, photo)
     if keep is not None:
         pred.save(keep)
     return pred
+
+
+def _load_kept(path: str, photo: str, keep: str | None):
+    """One photo's kept prediction, loaded when its turn comes (`_with_photo`)."""
+    return _with_photo(load_prediction_file(path), photo, keep)
 
 
 def _targets(args: argparse.Namespace, options, paths: list[str], names: list[str],
@@ -193,9 +195,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     for path in kept or ():
         # Each file read whole now, one at a time and let go, so that a bad value anywhere is
         # refused before any work; it is read again when its photo's turn comes.
-        pred = load_prediction_file(path)
-        options.check_image_size(pred.height, pred.width)
-        del pred
+        image.load_checked_prediction(path, options)
     from_prediction = image.late_input_checks(args, options, targets.get("export_scene:0"),
                                               None if kept is not None else paths[0])
 
@@ -210,10 +210,7 @@ def run(args: argparse.Namespace) -> dict[str, str]:
     ray_map_dir = tempfile.mkdtemp(prefix="unik3d_rays_")   # as image.py: this run's own, packed
     try:
         if from_prediction is not None:
-            from ..pipeline.prediction_file import attach_image
-            attach_image(from_prediction, paths[0])
-            if "prediction:0" in staging.tmp:
-                from_prediction.save(staging.tmp["prediction:0"])
+            _with_photo(from_prediction, paths[0], staging.tmp.get("prediction:0"))
         per_photo = [{"passes": staging.tmp.get(f"passes:{i}"),
                       "keep_prediction": None if rebuild else staging.tmp.get(f"prediction:{i}")}
                      for i in range(count)]

@@ -241,10 +241,16 @@ def late_input_checks(args: argparse.Namespace, options, scene_target: str | Non
         check_scene(scene_target, args.up_axis)
     if not args.from_prediction or photo is None:
         return None
+    return load_checked_prediction(prediction_path(args, photo), options)
+
+
+def load_checked_prediction(path: str, options):
+    """A kept prediction file, read whole and checked (its values, and its size against the
+    run's options): every refusal it can give, before any work."""
     from ..pipeline.prediction_file import load_prediction_file
-    from_prediction = load_prediction_file(prediction_path(args, photo))
-    options.check_image_size(from_prediction.height, from_prediction.width)
-    return from_prediction
+    pred = load_prediction_file(path)
+    options.check_image_size(pred.height, pred.width)
+    return pred
 
 
 def start_checked_blender(args: argparse.Namespace, options, scene_target: str | None):
